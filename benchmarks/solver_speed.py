@@ -2,20 +2,29 @@
 
 Times, after jit compilation, 10 iterations of the bidirectional WBA (``solve_wba_dense``,
 default :class:`~dtvsfm_jax.wba.WBAConfig`, float32) on synthetic flow at 160x120,
-320x240 and 640x480 (batch 1) and batches of 1, 4 and 16 at 160x120 (``jax.vmap``); in
-the same process, the same objective (same residuals, weights and gauge prior, float32)
-solved by optimistix's Levenberg-Marquardt with a matrix-free linear solve
-(``lineax.Normal(lineax.CG)``) and by ``scipy.optimize.least_squares`` (trust-region reflective,
-``lsmr``, finite differences with the sparse Jacobian pattern, float64) at 160x120, each
-for 10 iterations, with the final cost of each so that equal accuracy is visible; and the
-backward pass (gradient of a scalar of the solution with respect to flow and weights,
-implicit and unrolled adjoints) at 640x480. Backward rows time the whole
+320x240 and 640x480 (batch 1) and batches of 1, 4 and 16 at 160x120 (``jax.vmap``). Every
+program is compiled with the options of :mod:`solvers.compilation` (the library's own
+jitted entry points use them; on the CPU they let XLA vectorise the reductions); one
+extra row repeats 640x480 with XLA's default options (``compiler_options: {}``).
+
+Peers, in the same process, on the same objective (same residuals, weights and gauge
+prior) at 160x120:
+
+* optimistix's Levenberg-Marquardt with a matrix-free linear solve
+  (``lineax.Normal(lineax.CG)``, float32, same compiler options), run with ``max_steps``
+  climbing a ladder (10, 30, 100, 300, 1000) until its final cost is within 0.1% of
+  ours (``reached_target``) or a time budget runs out: the comparison at equal cost;
+* ``scipy.optimize.least_squares`` (trust-region reflective, ``lsmr``, finite
+  differences with the sparse Jacobian pattern, float64) for 10 evaluations.
+
+Last, the backward pass (gradient of a scalar of the solution with respect to flow and
+weights, implicit and unrolled adjoints) at 640x480. Backward rows time the whole
 value-and-gradient call; ``backward_only_ms`` subtracts the forward median.
 
     python benchmarks/solver_speed.py --json PATH [--quick]
 
-``--quick`` runs fewer repetitions and skips 640x480's unrolled backward and the batch of
-16, to finish in about a minute on an idle machine. Output: JSON with the command, the
+``--quick`` runs fewer repetitions, a shorter optimistix ladder (10, 40), and skips
+640x480's unrolled backward and the batch of 16. Output: JSON with the command, the
 configuration and a list ``cases`` (keys ``solver``, ``height``, ``width``, ``batch``,
 ``iters``, ``direction``, ``adjoint``, ``median_ms``, ``compile_s``, ``final_cost``,
 ``peak_rss_mb``, and ``median_cpu_ms``, the process CPU time per call, for the JAX
@@ -40,6 +49,7 @@ import scipy.sparse
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba_dense, wba_problem
+from solvers.compilation import compiler_options
 from solvers.global_params import GlobalParams
 from solvers.lie import se3_exp, se3_inverse
 
@@ -86,8 +96,9 @@ def timed(fn, args, repeats):
     return 1000.0 * float(np.median(times)), compile_s, out, 1000.0 * float(np.median(cpu_times))
 
 
-def case(solver, height, width, batch, direction, median_ms, compile_s, final_cost, adjoint=None, **extra):
-    row = dict(solver=solver, height=height, width=width, batch=batch, iters=ITERATIONS, direction=direction,
+def case(solver, height, width, batch, direction, median_ms, compile_s, final_cost, adjoint=None, iters=ITERATIONS,
+         **extra):
+    row = dict(solver=solver, height=height, width=width, batch=batch, iters=iters, direction=direction,
                adjoint=adjoint, median_ms=round(median_ms, 3), compile_s=round(compile_s, 3),
                final_cost=float(final_cost), peak_rss_mb=round(peak_rss_mb(), 1), **extra)
     print(json.dumps(row), flush=True)
@@ -134,33 +145,52 @@ def objective_pieces(pair, dtype):
     return residuals, y0
 
 
-def run_ours(pair, batch, repeats):
+def run_ours(pair, batch, repeats, options=None):
+    """Our solver; ``options`` are the XLA compiler options (default: :mod:`solvers.compilation`'s)."""
     height, width = pair["flow_r"].shape[:2]
+    options = compiler_options() if options is None else options
     call = wba_call(WBAConfig(iterations=ITERATIONS))
     if batch == 1:
-        fn, args = jax.jit(call), pair_args(pair)
+        fn, args = jax.jit(call, compiler_options=options), pair_args(pair)
     else:
-        fn = jax.jit(jax.vmap(call))
+        fn = jax.jit(jax.vmap(call), compiler_options=options)
         args = tuple(jnp.broadcast_to(a, (batch,) + a.shape) for a in pair_args(pair))
     median_ms, compile_s, out, cpu_ms = timed(fn, args, repeats)
     return case("ours", height, width, batch, "forward", median_ms, compile_s, jnp.max(out.cost),
-                median_cpu_ms=round(cpu_ms, 3)), median_ms
+                median_cpu_ms=round(cpu_ms, 3), compiler_options=options), median_ms
 
 
-def run_optimistix(pair, repeats):
+def run_optimistix(pair, repeats, max_steps):
+    """optimistix's LM on the same objective for at most ``max_steps`` steps (same compiler options)."""
     height, width = pair["flow_r"].shape[:2]
     residuals, y0 = objective_pieces(pair, jnp.float32)
     solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=1e-6)))
 
-    @jax.jit
     def solve(y):
-        sol = optx.least_squares(residuals, solver, y, max_steps=ITERATIONS, throw=False)
+        sol = optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)
         r = residuals(sol.value)
-        return 0.5 * jnp.sum(r * r)
+        return 0.5 * jnp.sum(r * r), sol.stats["num_steps"]
 
-    median_ms, compile_s, cost, cpu_ms = timed(solve, (y0,), repeats)
-    return case("optimistix", height, width, 1, "forward", median_ms, compile_s, cost,
-                median_cpu_ms=round(cpu_ms, 3), linear_solver="lineax.Normal(lineax.CG)")
+    median_ms, compile_s, (cost, steps), cpu_ms = timed(jax.jit(solve, compiler_options=compiler_options()), (y0,),
+                                                        repeats)
+    return case("optimistix", height, width, 1, "forward", median_ms, compile_s, cost, iters=int(steps),
+                median_cpu_ms=round(cpu_ms, 3), linear_solver="lineax.Normal(lineax.CG)", max_steps=max_steps)
+
+
+def optimistix_to_equal_cost(pair, repeats, target_cost, step_ladder, budget_s):
+    """optimistix with ``max_steps`` climbing ``step_ladder`` until its cost is within 0.1% of ``target_cost``.
+
+    Returns the rows; the last one reached the target unless the ladder or the time
+    budget ran out first (each row says ``reached_target``).
+    """
+    rows, start = [], time.perf_counter()
+    for max_steps in step_ladder:
+        row = run_optimistix(pair, repeats, max_steps)
+        row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))
+        rows.append(row)
+        if row["reached_target"] or time.perf_counter() - start > budget_s:
+            break
+    return rows
 
 
 def run_scipy(pair, repeats):
@@ -203,7 +233,7 @@ def run_backward(pair, adjoint, forward_ms, repeats):
         out = call(T_init, flow_r, flow_s, weight_r, weight_s, K)
         return jnp.sum(out.T[:3, :]) + jnp.mean(out.depth_r), out.cost
 
-    fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+    fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True), compiler_options=compiler_options())
     p = pair
     median_ms, compile_s, ((_, cost), _), cpu_ms = timed(fn, (p["flow_r"], p["weight_r"], p["T_init"], p["flow_s"],
                                                               p["weight_s"], p["K"]), repeats)
@@ -223,9 +253,13 @@ def main(argv=None):
     for size, pair in pairs.items():
         row, forward_ms[size] = run_ours(pair, 1, repeats)
         cases.append(row)
+    cases.append(run_ours(pairs[(480, 640)], 1, repeats, options={})[0])
     for batch in ((4,) if args.quick else (4, 16)):
         cases.append(run_ours(pairs[(120, 160)], batch, repeats)[0])
-    cases.append(run_optimistix(pairs[(120, 160)], max(1, repeats // 3)))
+    ours_small_cost = next(c["final_cost"] for c in cases if (c["height"], c["batch"]) == (120, 1))
+    ladder = (10, 40) if args.quick else (10, 30, 100, 300, 1000)
+    cases += optimistix_to_equal_cost(pairs[(120, 160)], 1 if args.quick else 2, ours_small_cost, ladder,
+                                      budget_s=120.0 if args.quick else 1200.0)
     cases.append(run_scipy(pairs[(120, 160)], repeats))
     for adjoint in (("implicit",) if args.quick else ("implicit", "unrolled")):
         cases.append(run_backward(pairs[(480, 640)], adjoint, forward_ms[(480, 640)], repeats))

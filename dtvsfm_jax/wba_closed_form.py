@@ -51,6 +51,20 @@ import jax
 import jax.numpy as jnp
 
 
+def _own_pass(*operands):
+    """The operands behind an optimisation barrier, so that this pass shares nothing with others.
+
+    Every pass over the sites (depth floor, reduction, depth step, cost) recomputes the
+    projection and the Jacobian rows from ``(T, depth, sites, weights)``. Without the
+    barrier XLA's common-subexpression elimination merges those computations across the
+    passes of an iteration and then materialises dozens of ``(N,)`` intermediates in
+    memory; with it each pass compiles to one fused loop that reads only its inputs. Each
+    pass passes all its operands, its own ones included (``dp``, ``damping``), so that no
+    two barriers are identical (XLA would merge those too).
+    """
+    return jax.lax.optimization_barrier(operands)
+
+
 def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
@@ -105,6 +119,7 @@ def direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward: boo
 
 def direction_cost(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
     """``1/2 sum w |pi_b(X) - q|^2`` of one direction (no Jacobians)."""
+    T, K_a, K_b, sites, weights, depth = _own_pass(T, K_a, K_b, sites, weights, depth)
     _, _, _, X = _camera_points(T, K_a, sites, depth, backward)
     u, v, _, in_front = _projection(K_b, X, min_depth)
     e_u, e_v = u - sites[2], v - sites[3]
@@ -135,6 +150,7 @@ def direction_blocks(T, K_a, K_b, sites, weights, depth, min_depth, backward: bo
 
 def direction_max_H_dd(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
     """``max_i H_dd[i]`` of one direction (the scale of the depth damping floor)."""
+    T, K_a, K_b, sites, weights, depth = _own_pass(T, K_a, K_b, sites, weights, depth)
     _, _, J_u_Z, J_v_Z, _, _, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
     return jnp.max(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), initial=0.0)
 
@@ -163,6 +179,8 @@ def direction_reduced(T, K_a, K_b, sites, weights, depth, min_depth, backward: b
     The 21 entries of ``S_schur``, the 6 of ``b`` and the 6 of the extra diagonal term
     are sums over sites of products of the feature rows, taken in one fused pass.
     """
+    T, K_a, K_b, sites, weights, depth, damping, floor_d = _own_pass(T, K_a, K_b, sites, weights, depth, damping,
+                                                                     floor_d)
     J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
     j2 = J_u_Z * J_u_Z + J_v_Z * J_v_Z
     c = w * j2 / (w * j2 * (1.0 + damping) + floor_d)
@@ -186,6 +204,8 @@ def direction_reduced(T, K_a, K_b, sites, weights, depth, min_depth, backward: b
 
 def direction_depth_step(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool, damping, floor_d, dp):
     """Back-substituted depth step ``dd = -w j^T (e + J dp) / H_dd~`` of one direction."""
+    T, K_a, K_b, sites, weights, depth, damping, floor_d, dp = _own_pass(T, K_a, K_b, sites, weights, depth,
+                                                                         damping, floor_d, dp)
     J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
     j2 = J_u_Z * J_u_Z + J_v_Z * J_v_Z
     H_dd = w * j2 * (1.0 + damping) + floor_d

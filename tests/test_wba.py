@@ -11,6 +11,7 @@ from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
 from solvers import status
 from solvers.arrowhead import damp, newton_step
+from solvers.compilation import jit as solver_jit
 from solvers.global_params import GlobalParams
 from solvers.lie import se3_exp, se3_inverse, so3_log
 from solvers.structured_problem import ProblemData, Variables, gauss_newton_system
@@ -265,3 +266,27 @@ def test_flat_sites_with_sparse_matches_equal_dense():
         s["K"], s["K"])
     np.testing.assert_allclose(flat.T, dense.T, atol=1e-6)
     np.testing.assert_allclose(flat.depth_r[:-1], dense.depth_r.ravel(), rtol=1e-5)
+
+
+def test_cpu_compiler_options_keep_results_and_robustness():
+    """``solvers.compilation.jit`` (reassociation on, NaN / inf semantics kept) changes only rounding."""
+    fast_solve = solver_jit(lambda T_init, flow_r, flow_s, weight_r, weight_s, K: solve_wba_dense(
+        T_init, flow_r, flow_s, weight_r, weight_s, K, K, config=DEFAULT))
+    s = scene(**SMALL, dtype=jnp.float32, noise=0.1)
+    plain, fast = run(s, DEFAULT), fast_solve(s["T_init"], s["flow_r"], s["flow_s"], s["weight_r"], s["weight_s"],
+                                              s["K"])
+    np.testing.assert_allclose(fast.T, plain.T, atol=1e-5)
+    np.testing.assert_allclose(fast.depth_r, plain.depth_r, rtol=1e-4)
+    np.testing.assert_allclose(fast.cost, plain.cost, rtol=1e-4)
+    bad = np.zeros(s["flow_r"].shape[:2], bool)
+    bad[3:9, 5:12] = True
+    flow_r = jnp.where(jnp.asarray(bad)[..., None], jnp.nan, s["flow_r"])
+    weight_s = s["weight_s"].at[0, :10].set(jnp.inf)
+    with_nan = fast_solve(s["T_init"], flow_r, s["flow_s"], s["weight_r"], weight_s, s["K"])
+    zeroed = fast_solve(s["T_init"], s["flow_r"], s["flow_s"], jnp.where(jnp.asarray(bad), 0.0, s["weight_r"]),
+                        s["weight_s"].at[0, :10].set(0.0), s["K"])
+    assert finite(with_nan)
+    np.testing.assert_allclose(with_nan.T, zeroed.T, atol=1e-6)
+    zeros = jnp.zeros_like(s["weight_r"])
+    empty = fast_solve(s["T_init"], s["flow_r"], s["flow_s"], zeros, zeros, s["K"])
+    assert finite(empty) and int(empty.status) == status.NO_DATA

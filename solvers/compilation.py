@@ -1,0 +1,41 @@
+"""XLA compiler options for programs that contain the solver, and a ``jit`` that applies them.
+
+A solver iteration is a handful of reductions over every site (the Schur-reduced
+``6 x 6`` system, the cost, the depth-damping floor). On the CPU, XLA emits a reduction as a
+scalar loop that adds the sites in their strict IEEE order, so the reduction cannot use
+the vector units; it runs about 3 times slower than the arithmetic it sums. Allowing
+the compiler to reassociate floating-point additions and multiplications
+(``xla_cpu_enable_fast_math``) lets it vectorise those loops. Every other IEEE
+guarantee stays on: NaN and infinity semantics (the solver's ``isfinite`` tests and its
+zero-weighting of non-finite data depend on them), exact division, and exact
+transcendental functions. The only numerical change is the order of the summation,
+which moves a float32 sum by a few units in the last place.
+
+The options are per executable: they apply to the outermost compiled function, so
+compile that one with :func:`jit` (or pass ``compiler_options=compiler_options()`` to
+``jax.jit``). On other backends :func:`compiler_options` is empty.
+"""
+
+from __future__ import annotations
+
+import jax
+
+#: CPU options: reassociation allowed, NaN / inf / division / function semantics honoured.
+CPU_COMPILER_OPTIONS = {
+    "xla_cpu_enable_fast_math": True,
+    "xla_cpu_fast_math_honor_nans": True,
+    "xla_cpu_fast_math_honor_infs": True,
+    "xla_cpu_fast_math_honor_division": True,
+    "xla_cpu_fast_math_honor_functions": True,
+}
+
+
+def compiler_options(backend: str | None = None) -> dict:
+    """The options for ``backend`` (default: JAX's default backend); empty except on the CPU."""
+    backend = jax.default_backend() if backend is None else backend
+    return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else {}
+
+
+def jit(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the default backend."""
+    return jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
