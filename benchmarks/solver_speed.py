@@ -10,10 +10,11 @@ extra row repeats 640x480 with XLA's default options (``compiler_options: {}``).
 Peers, in the same process, on the same objective (same residuals, weights and gauge
 prior) at 160x120:
 
-* optimistix's Levenberg-Marquardt with a matrix-free linear solve
-  (``lineax.Normal(lineax.CG)``, float32, same compiler options), run with ``max_steps``
-  climbing a ladder (10, 30, 100, 300, 1000) until its final cost is within 0.1% of
-  ours (``reached_target``) or a time budget runs out: the comparison at equal cost;
+* optimistix's Gauss-Newton, Dogleg and Levenberg-Marquardt with a matrix-free linear
+  solve (``lineax.Normal(lineax.CG)``, same compiler options; float64 and Jacobi-scaled
+  variables, see :func:`run_optimistix`), each run with ``max_steps`` climbing a ladder
+  (3, 10, 30, 100, 300) until its final cost is within 0.1% of ours
+  (``reached_target``) or a time budget runs out: the comparison at equal cost;
 * ``scipy.optimize.least_squares`` (trust-region reflective, ``lsmr``, finite
   differences with the sparse Jacobian pattern, float64) for 10 evaluations.
 
@@ -23,7 +24,7 @@ value-and-gradient call; ``backward_only_ms`` subtracts the forward median.
 
     python benchmarks/solver_speed.py --json PATH [--quick]
 
-``--quick`` runs fewer repetitions, a shorter optimistix ladder (10, 40), and skips
+``--quick`` runs fewer repetitions, a shorter optimistix ladder (3, 10, 30, 100), and skips
 640x480's unrolled backward and the batch of 16. Output: JSON with the command, the
 configuration and a list ``cases`` (keys ``solver``, ``height``, ``width``, ``batch``,
 ``iters``, ``direction``, ``adjoint``, ``median_ms``, ``compile_s``, ``final_cost``,
@@ -34,6 +35,7 @@ solvers), also printed one line per case.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import sys
@@ -160,44 +162,98 @@ def run_ours(pair, batch, repeats, options=None):
                 median_cpu_ms=round(cpu_ms, 3), compiler_options=options), median_ms
 
 
-def run_optimistix(pair, repeats, max_steps):
-    """optimistix's LM on the same objective for at most ``max_steps`` steps (same compiler options)."""
+@contextlib.contextmanager
+def float64():
+    """JAX with 64-bit types enabled inside the block (the float64 peers)."""
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
+def jacobi_scaling(residuals, y0):
+    """``1 / sqrt(diag(J^T J))`` at ``y0`` per variable block ``(pose, depth_r, depth_s)``.
+
+    The pose columns come from six JVPs; every residual row sees one depth only, so one
+    JVP with a tangent of ones per depth group gives each depth column's two entries.
+    """
+    n = y0[1].shape[0]
+    zeros = tuple(jnp.zeros_like(a) for a in y0)
+
+    def jvp(tangent):
+        return jax.jvp(residuals, (y0,), (tangent,))[1]
+
+    diag_p = jnp.stack([jnp.sum(jvp((jnp.eye(6, dtype=y0[0].dtype)[k], zeros[1], zeros[2])) ** 2) for k in range(6)])
+    rows_r = jvp((zeros[0], jnp.ones_like(y0[1]), zeros[2]))[:4 * n].reshape(2, n, 2)[0]
+    rows_s = jvp((zeros[0], zeros[1], jnp.ones_like(y0[2])))[:4 * n].reshape(2, n, 2)[1]
+    diags = (diag_p, jnp.sum(rows_r**2, axis=-1), jnp.sum(rows_s**2, axis=-1))
+    return tuple(jax.lax.rsqrt(jnp.maximum(d, 1e-12 * jnp.max(d))) for d in diags)
+
+
+#: optimistix solvers of the peer rows, each with a matrix-free CG on the normal equations.
+OPTIMISTIX_SOLVERS = {
+    "GaussNewton": lambda cg: optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=cg),
+    "Dogleg": lambda cg: optx.Dogleg(rtol=1e-8, atol=1e-8, linear_solver=cg),
+    "LevenbergMarquardt": lambda cg: optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=cg),
+}
+
+
+def run_optimistix(pair, repeats, solver_name, max_steps):
+    """An optimistix solver on the same objective, at most ``max_steps`` steps.
+
+    float64, and the variables scaled by :func:`jacobi_scaling` (``y = y0 + D z``): in
+    float32, or unscaled, lineax's CG breaks down on this problem (non-finite output or
+    its step limit after the first step, so the solve stops where it started). CG on the
+    normal equations with ``rtol = atol = 1e-3``, at most 200 CG steps. Same compiler
+    options as ours; the scaling is computed outside the timed call.
+    """
     height, width = pair["flow_r"].shape[:2]
-    residuals, y0 = objective_pieces(pair, jnp.float32)
-    solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=1e-6)))
+    with float64():
+        residuals, y0 = objective_pieces(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), pair),
+                                         jnp.float64)
+        scale = jacobi_scaling(residuals, y0)
 
-    def solve(y):
-        sol = optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)
-        r = residuals(sol.value)
-        return 0.5 * jnp.sum(r * r), sol.stats["num_steps"]
+        def scaled_residuals(z, args=None):
+            return residuals(tuple(a + d * b for a, d, b in zip(y0, scale, z)))
 
-    median_ms, compile_s, (cost, steps), cpu_ms = timed(jax.jit(solve, compiler_options=compiler_options()), (y0,),
-                                                        repeats)
+        cg = lx.Normal(lx.CG(rtol=1e-3, atol=1e-3, max_steps=200))
+        solver = OPTIMISTIX_SOLVERS[solver_name](cg)
+
+        def solve(z):
+            sol = optx.least_squares(scaled_residuals, solver, z, max_steps=max_steps, throw=False)
+            r = scaled_residuals(sol.value)
+            return 0.5 * jnp.sum(r * r), sol.stats["num_steps"]
+
+        z0 = tuple(jnp.zeros_like(a) for a in y0)
+        median_ms, compile_s, (cost, steps), cpu_ms = timed(jax.jit(solve, compiler_options=compiler_options()),
+                                                            (z0,), repeats)
     return case("optimistix", height, width, 1, "forward", median_ms, compile_s, cost, iters=int(steps),
-                median_cpu_ms=round(cpu_ms, 3), linear_solver="lineax.Normal(lineax.CG)", max_steps=max_steps)
+                median_cpu_ms=round(cpu_ms, 3), optimistix_solver=solver_name, dtype="float64",
+                linear_solver="lineax.Normal(lineax.CG(rtol=1e-3, atol=1e-3, max_steps=200))", max_steps=max_steps)
 
 
 def optimistix_to_equal_cost(pair, repeats, target_cost, step_ladder, budget_s):
-    """optimistix with ``max_steps`` climbing ``step_ladder`` until its cost is within 0.1% of ``target_cost``.
+    """Each optimistix solver with ``max_steps`` climbing ``step_ladder`` until its cost is within 0.1% of ours.
 
-    Returns the rows; the last one reached the target unless the ladder or the time
-    budget ran out first (each row says ``reached_target``).
+    Returns the rows; a solver's last row reached the target unless the ladder or the
+    time budget ran out first (each row says ``reached_target``).
     """
     rows, start = [], time.perf_counter()
-    for max_steps in step_ladder:
-        row = run_optimistix(pair, repeats, max_steps)
-        row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))
-        rows.append(row)
-        if row["reached_target"] or time.perf_counter() - start > budget_s:
-            break
+    for solver_name in OPTIMISTIX_SOLVERS:
+        for max_steps in step_ladder:
+            row = run_optimistix(pair, repeats, solver_name, max_steps)
+            row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))
+            rows.append(row)
+            if row["reached_target"] or time.perf_counter() - start > budget_s:
+                break
     return rows
 
 
 def run_scipy(pair, repeats):
     height, width = pair["flow_r"].shape[:2]
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
+    with float64():
         residuals, y0 = objective_pieces(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), pair),
                                          jnp.float64)
         n = height * width
@@ -218,8 +274,6 @@ def run_scipy(pair, repeats):
             result = scipy.optimize.least_squares(f, v0, jac_sparsity=pattern, method="trf", tr_solver="lsmr",
                                                   max_nfev=ITERATIONS, x_scale="jac")
             times.append(time.perf_counter() - start)
-    finally:
-        jax.config.update("jax_enable_x64", previous)
     return case("scipy", height, width, 1, "forward", 1000.0 * float(np.median(times)), 0.0, result.cost,
                 method="trf+lsmr, jac_sparsity", nfev=int(result.nfev))
 
@@ -257,7 +311,7 @@ def main(argv=None):
     for batch in ((4,) if args.quick else (4, 16)):
         cases.append(run_ours(pairs[(120, 160)], batch, repeats)[0])
     ours_small_cost = next(c["final_cost"] for c in cases if (c["height"], c["batch"]) == (120, 1))
-    ladder = (10, 40) if args.quick else (10, 30, 100, 300, 1000)
+    ladder = (3, 10, 30, 100) if args.quick else (3, 10, 30, 100, 300)
     cases += optimistix_to_equal_cost(pairs[(120, 160)], 1 if args.quick else 2, ours_small_cost, ladder,
                                       budget_s=120.0 if args.quick else 1200.0)
     cases.append(run_scipy(pairs[(120, 160)], repeats))
