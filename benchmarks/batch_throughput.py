@@ -123,6 +123,7 @@ def _stage_profile(data: dict, batch: int, repeats: int, config) -> dict:
     from dtvsfm_jax.pipeline.post_flow import ransac_config
     from dtvsfm_jax.ransac_jax import estimate_essential_ransac
     from dtvsfm_jax.wba import WBAConfig
+    from solvers.compilation import jit as solver_jit
 
     inputs = {k: jnp.asarray(v) for k, v in _slice(data, batch).items()}
     keys = pair_keys(jax.random.key(config.seed), batch)
@@ -154,7 +155,7 @@ def _stage_profile(data: dict, batch: int, repeats: int, config) -> dict:
                 inputs["K_s"])
     profile = {"batch": batch}
     for name, stage, args in (("ransac", ransac_stage, ransac_args), ("wba_refinement", wba_stage, wba_args)):
-        batched_fn, single_fn = jax.jit(jax.vmap(stage)), jax.jit(stage)
+        batched_fn, single_fn = solver_jit(jax.vmap(stage)), solver_jit(stage)
         _, batched_ms, _ = _time(lambda: batched_fn(*args), repeats)  # noqa: B023
         _, loop_ms, _ = _time(lambda: [single_fn(*(a[b] for a in args)) for b in range(batch)], repeats)  # noqa: B023
         profile[name] = {"batched_ms_per_pair": batched_ms / batch, "loop_ms_per_pair": loop_ms / batch,

@@ -55,6 +55,7 @@ from dtvsfm_jax.reweighting.structured_outliers import MovingObjectConfig, movin
 from dtvsfm_jax.reweighting.training import PairBatch, make_batch, make_train_step, reweighted_wba  # noqa: E402
 from dtvsfm_jax.wba import WBAConfig  # noqa: E402
 from solvers import status  # noqa: E402
+from solvers.compilation import jit as solver_jit  # noqa: E402
 from solvers.lie import so3_exp  # noqa: E402
 
 
@@ -152,7 +153,7 @@ def run(config: ExperimentConfig, json_path: Path) -> dict:
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=config.final_lr_fraction)
     optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
     implicit, unrolled = (WBAConfig(iterations=config.wba_iterations, adjoint=a) for a in ("implicit", "unrolled"))
-    solve = jax.jit(lambda p, b: reweighted_wba(model, p, b, implicit))
+    solve = solver_jit(lambda p, b: reweighted_wba(model, p, b, implicit))
     evaluate = lambda p, b: solve(p, b).T  # noqa: E731
     converged = lambda p, b: float(np.mean(np.asarray(solve(p, b).status) == status.CONVERGED))  # noqa: E731
 

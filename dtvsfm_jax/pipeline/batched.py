@@ -42,6 +42,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.post_flow import PoseEstimate, estimate_pose_from_flow
+from solvers.compilation import jit as solver_jit
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -54,7 +55,7 @@ def pair_keys(key: jnp.ndarray, batch: int) -> jnp.ndarray:
     return jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(batch))
 
 
-@partial(jax.jit, static_argnames="config")
+@partial(solver_jit, static_argnames="config")
 def _estimate_batch(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s, keys, config):
     """The vmapped per-pair pipeline on one device's share of the batch."""
     return jax.vmap(partial(estimate_pose_from_flow, config=config))(

@@ -28,6 +28,7 @@ from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers, sample_grid_top_k
 from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac
 from dtvsfm_jax.wba import WBAConfig
+from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
 
@@ -58,7 +59,7 @@ def ransac_config(config: PipelineConfig) -> RansacConfig:
                         confidence=config.ransac_confidence)
 
 
-@partial(jax.jit, static_argnames="config")
+@partial(solver_jit, static_argnames="config")
 def estimate_pose_from_flow(flow_r2s, flow_s2r, confidence_r, confidence_s, K_r, K_s, key,
                             config: PipelineConfig = PipelineConfig()) -> PoseEstimate:
     """Pose and depth of one pair from its flows ``(H, W, 2)`` and confidences ``(H, W)``.

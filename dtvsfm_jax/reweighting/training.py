@@ -26,6 +26,7 @@ from dtvsfm_jax.reweighting.network import ConfidenceReweighting
 from dtvsfm_jax.reweighting.pose_loss import pose_loss
 from dtvsfm_jax.reweighting.structured_outliers import MovingObjectPair
 from dtvsfm_jax.wba import WBAConfig, WBAResult, solve_wba_dense
+from solvers.compilation import jit as solver_jit
 
 
 class PairBatch(NamedTuple):
@@ -78,7 +79,7 @@ def make_train_step(model: ConfidenceReweighting, optimizer: optax.GradientTrans
     """
     value_and_grad = jax.value_and_grad(partial(batch_loss, model, wba_config=wba_config), has_aux=True)
 
-    @jax.jit
+    @solver_jit
     def step(params, opt_state, batch: PairBatch):
         (loss, _), grads = value_and_grad(params, batch)
         updates, opt_state = optimizer.update(grads, opt_state, params)
