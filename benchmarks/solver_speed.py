@@ -18,6 +18,10 @@ prior) at 160x120:
 * ``scipy.optimize.least_squares`` (trust-region reflective, ``lsmr``, finite
   differences with the sparse Jacobian pattern, float64) for 10 evaluations.
 
+The memory floor: the bandwidth of a streaming kernel on this machine, the bytes any
+solver must move per iteration at 640x480 (:data:`FLOOR_BYTES_PER_SITE`), and ours per
+iteration from the 10- and 1-iteration solves.
+
 Last, the backward pass (gradient of a scalar of the solution with respect to flow and
 weights, implicit and unrolled adjoints) at 640x480. Backward rows time the whole
 value-and-gradient call; ``backward_only_ms`` subtracts the forward median.
@@ -147,19 +151,42 @@ def objective_pieces(pair, dtype):
     return residuals, y0
 
 
-def run_ours(pair, batch, repeats, options=None):
+def run_ours(pair, batch, repeats, options=None, iterations=ITERATIONS):
     """Our solver; ``options`` are the XLA compiler options (default: :mod:`solvers.compilation`'s)."""
     height, width = pair["flow_r"].shape[:2]
     options = compiler_options() if options is None else options
-    call = wba_call(WBAConfig(iterations=ITERATIONS))
+    call = wba_call(WBAConfig(iterations=iterations))
     if batch == 1:
         fn, args = jax.jit(call, compiler_options=options), pair_args(pair)
     else:
         fn = jax.jit(jax.vmap(call), compiler_options=options)
         args = tuple(jnp.broadcast_to(a, (batch,) + a.shape) for a in pair_args(pair))
     median_ms, compile_s, out, cpu_ms = timed(fn, args, repeats)
-    return case("ours", height, width, batch, "forward", median_ms, compile_s, jnp.max(out.cost),
+    return case("ours", height, width, batch, "forward", median_ms, compile_s, jnp.max(out.cost), iters=iterations,
                 median_cpu_ms=round(cpu_ms, 3), compiler_options=options), median_ms
+
+
+#: Bytes per site, direction and iteration that any solver must move: read the site
+#: ``(px, py, qx, qy)``, its weight and depth, write the depth (float32).
+FLOOR_BYTES_PER_SITE = 4 * (4 + 1 + 1 + 1)
+
+
+def memory_floor(pair, repeats, ms_10, ms_1):
+    """The memory-bandwidth floor of one iteration at ``pair``'s size, and ours per iteration.
+
+    Bandwidth: a jitted ``2 x + 1`` over 64 MiB of float32 (read once, written once).
+    Ours per iteration: ``(t(10 iterations) - t(1 iteration)) / 9``.
+    """
+    height, width = pair["flow_r"].shape[:2]
+    x = jnp.ones(16 * 2**20, jnp.float32)
+    stream_ms, _, _, _ = timed(jax.jit(lambda v: 2.0 * v + 1.0), (x,), repeats)
+    bandwidth = 2 * x.nbytes / (stream_ms / 1000.0)
+    floor_bytes = 2 * height * width * FLOOR_BYTES_PER_SITE
+    row = dict(solver="memory_floor", height=height, width=width, bandwidth_gb_s=round(bandwidth / 1e9, 2),
+               floor_bytes_per_iteration=floor_bytes, floor_ms_per_iteration=round(1000.0 * floor_bytes / bandwidth, 3),
+               ours_ms_per_iteration=round((ms_10 - ms_1) / (ITERATIONS - 1), 3))
+    print(json.dumps(row), flush=True)
+    return row
 
 
 @contextlib.contextmanager
@@ -308,9 +335,11 @@ def main(argv=None):
         row, forward_ms[size] = run_ours(pair, 1, repeats)
         cases.append(row)
     cases.append(run_ours(pairs[(480, 640)], 1, repeats, options={})[0])
+    one_iteration, ms_1 = run_ours(pairs[(480, 640)], 1, repeats, iterations=1)
+    cases += [one_iteration, memory_floor(pairs[(480, 640)], repeats, forward_ms[(480, 640)], ms_1)]
     for batch in ((4,) if args.quick else (4, 16)):
         cases.append(run_ours(pairs[(120, 160)], batch, repeats)[0])
-    ours_small_cost = next(c["final_cost"] for c in cases if (c["height"], c["batch"]) == (120, 1))
+    ours_small_cost = cases[0]["final_cost"]  # ours at 160x120, batch 1
     ladder = (3, 10, 30, 100) if args.quick else (3, 10, 30, 100, 300)
     cases += optimistix_to_equal_cost(pairs[(120, 160)], 1 if args.quick else 2, ours_small_cost, ladder,
                                       budget_s=120.0 if args.quick else 1200.0)
