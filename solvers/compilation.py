@@ -11,12 +11,18 @@ zero-weighting of non-finite data depend on them), exact division, and exact
 transcendental functions. The only numerical change is the order of the summation,
 which moves a float32 sum by a few units in the last place.
 
-The options are per executable: they apply to the outermost compiled function, so
-compile that one with :func:`jit` (or pass ``compiler_options=compiler_options()`` to
-``jax.jit``). On other backends :func:`compiler_options` is empty.
+The options are per executable: JAX accepts them only on the outermost compiled
+function. :func:`jit` therefore compiles two versions of ``fun``: with the options when
+it is called on concrete arrays (the outermost call), and plain when it is called
+inside another transformation (``jit``, ``grad``, ``vmap``: any argument is a tracer),
+where the enclosing program's options apply. Compile your own outermost function with
+:func:`jit` (or pass ``compiler_options=compiler_options()`` to ``jax.jit``) to get them
+there. On other backends :func:`compiler_options` is empty.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 
@@ -37,5 +43,13 @@ def compiler_options(backend: str | None = None) -> dict:
 
 
 def jit(fun, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the default backend."""
-    return jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
+    """``jax.jit(fun, **jit_kwargs)``, with :func:`compiler_options` when called outermost (module docstring)."""
+    outermost = jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
+    nested = jax.jit(fun, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
+        return (nested if traced else outermost)(*args, **kwargs)
+
+    return call

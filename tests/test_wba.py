@@ -290,3 +290,5 @@ def test_cpu_compiler_options_keep_results_and_robustness():
     zeros = jnp.zeros_like(s["weight_r"])
     empty = fast_solve(s["T_init"], s["flow_r"], s["flow_s"], zeros, zeros, s["K"])
     assert finite(empty) and int(empty.status) == status.NO_DATA
+    nested = jax.jit(fast_solve)(s["T_init"], s["flow_r"], s["flow_s"], s["weight_r"], s["weight_s"], s["K"])
+    np.testing.assert_allclose(nested.T, plain.T, atol=1e-6)  # inside jit: compiled without the options
