@@ -1,6 +1,7 @@
 """The paper's pose ablation (its Table V): which flow, which mask, how many refinements.
 
-``python benchmarks/pose_ablation.py --json PATH [--quick] [--scannet DIR] [--synthetic-pairs N]``
+``python benchmarks/pose_ablation.py --json PATH [--quick] [--only synthetic|scannet] [--scannet DIR]
+[--synthetic-pairs N]``
 
 On (a) held-out synthetic pairs and (b) the ScanNet sample at 640x480 (when its folder
 exists), the flow of every pair is computed once (classical backend by default) and the
@@ -9,12 +10,16 @@ post-flow stages are run in every configuration of the table:
 * RANSAC on the forward flow with the confidence mask (the initial pose alone);
 * WBA on the forward flow with the mask RANSAC / confidence / confidence + RANSAC;
 * the same four with forward and backward flow;
-* refinement iterations 0 to 4 for the best WBA row (the poses after each round of one run);
+* refinement iterations 0 to 4 for the best WBA row (the poses after each round of one run),
+  and as their peer the best row without refinement but with the solver budget of all five
+  bundle adjustments (``5 x wba_iterations`` iterations in one WBA): a gain of the
+  refinement rows over it is the refinement's, not that of a longer solve;
 
 and, in the same run, baselines that need no flow: SIFT (4096, ratio 0.8) with OpenCV's
 essential-matrix RANSAC and with USAC_MAGSAC, and SIFT with poselib where it is installed.
-Every row reports AUC@5/10/20 (percent, SuperGlue's ``pose_auc``), the mean rotation and
-translation-direction errors (degrees) and the failures (counted at 180 degrees). The
+Every row reports AUC@5/10/20 (percent, SuperGlue's ``pose_auc``), the mean and median
+rotation and translation-direction errors (degrees) and the failures (counted at 180
+degrees); the mean is dominated by the few pairs that fail, the median is not. The
 WBA rows run without refinement. JSON: ``{"datasets": {NAME: {"rows": [...]}}, ...}``.
 """
 
@@ -42,6 +47,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
 #: Seeds of the held-out synthetic pairs (disjoint from the training seeds of the networks).
 SYNTHETIC_SEED0 = 3_000_000
+#: Refinement rounds of the refinement rows (the paper's 4).
+REFINEMENT_ROUNDS = 4
 MASKS = {"RANSAC": "ransac", "confidence": "confidence", "confidence + RANSAC": "confidence_and_ransac"}
 
 
@@ -111,7 +118,8 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
         errors = [failure if p is None else pick(p) for p in per_pair]
         rows.append(summarise(name, errors, sum(p is None for p in per_pair)))
         print(f"  {name:<52s} AUC@5/10/20 {rows[-1]['auc@5']:5.1f} {rows[-1]['auc@10']:5.1f} {rows[-1]['auc@20']:5.1f}"
-              f"  mean e_R {rows[-1]['mean_rotation_error_deg']:.3f}  e_t {rows[-1]['mean_translation_error_deg']:.3f}",
+              f"  mean e_R {rows[-1]['mean_rotation_error_deg']:.3f}  e_t {rows[-1]['mean_translation_error_deg']:.3f}"
+              f"  median e_R {rows[-1]['median_rotation_error_deg']:.3f}  e_t {rows[-1]['median_translation_error_deg']:.3f}",
               flush=True)
 
     best = None
@@ -126,9 +134,15 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
             if best is None or rows[-1]["auc@20"] > best[0]:
                 best = (rows[-1]["auc@20"], backward, MASKS[label], rows[-1]["method"])
     _, backward, mode, best_name = best
-    refined = run_rows(dataclasses.replace(base, use_backward_flow=backward, mask_mode=mode, refinement_iterations=4))
-    for k in range(5):
+    refined_config = dataclasses.replace(base, use_backward_flow=backward, mask_mode=mode,
+                                         refinement_iterations=REFINEMENT_ROUNDS)
+    refined = run_rows(refined_config)
+    for k in range(REFINEMENT_ROUNDS + 1):
         add_row(f"{best_name}, {k} refinement iterations", refined, lambda p, k=k: p[1][k])
+    # The same solver budget without refinement: is a gain the refinement's, or more iterations'?
+    budget = (REFINEMENT_ROUNDS + 1) * base.wba_iterations
+    longer = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_iterations=budget))
+    add_row(f"{best_name}, 0 refinement iterations, {budget} WBA iterations", longer, lambda p: p[1][0])
 
     for label, method in (("SIFT + OpenCV RANSAC", "ransac"), ("SIFT + OpenCV USAC_MAGSAC", "usac_magsac"),
                           ("SIFT + poselib", "poselib")):
@@ -155,15 +169,19 @@ def main(argv=None) -> int:
     parser.add_argument("--synthetic-size", nargs=2, type=int, default=[192, 144], metavar=("W", "H"))
     parser.add_argument("--scannet", type=Path, default=DEFAULT_SCANNET, help="ScanNet sample folder")
     parser.add_argument("--flow-backend", default="classical")
+    parser.add_argument("--only", choices=("synthetic", "scannet"), help="run one of the two datasets")
     args = parser.parse_args(argv)
     count = 6 if args.quick else args.synthetic_pairs
     base = PipelineConfig(flow_backend=args.flow_backend)
     report = {"command": "python benchmarks/pose_ablation.py " + " ".join(sys.argv[1:]),
               "config": dataclasses.asdict(base), "datasets": {}}
-    print(f"(a) synthetic: {count} pairs at {args.synthetic_size[0]}x{args.synthetic_size[1]}", flush=True)
-    report["datasets"]["synthetic"] = run_dataset(synthetic_samples(count, tuple(args.synthetic_size)),
-                                                  args.flow_backend, base)
-    if (args.scannet / "pairs_with_gt.txt").exists():
+    if args.only in (None, "synthetic"):
+        print(f"(a) synthetic: {count} pairs at {args.synthetic_size[0]}x{args.synthetic_size[1]}", flush=True)
+        report["datasets"]["synthetic"] = run_dataset(synthetic_samples(count, tuple(args.synthetic_size)),
+                                                      args.flow_backend, base)
+    if args.only == "synthetic":
+        print("(b) ScanNet sample skipped: --only synthetic", flush=True)
+    elif (args.scannet / "pairs_with_gt.txt").exists():
         limit = 3 if args.quick else None
         print(f"(b) ScanNet sample at 640x480 ({args.scannet})", flush=True)
         report["datasets"]["scannet_sample"] = run_dataset(scannet_samples(args.scannet, limit), args.flow_backend,
