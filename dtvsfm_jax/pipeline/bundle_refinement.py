@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from dtvsfm_jax.geometry import pixel_grid
 from dtvsfm_jax.pipeline.refinement import refine_direction
 from dtvsfm_jax.wba import WBAConfig, solve_wba
+from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
 
@@ -55,7 +56,7 @@ def _sites(flow, weight, extra_pixels, extra_targets, extra_weights):
             jnp.concatenate([weight.reshape(-1), extra_weights]))
 
 
-@partial(jax.jit, static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config"))
+@partial(solver_jit, static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config"))
 def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, extra_r, extra_s,
                              refinement_iterations: int, rbf_sigma: float, flow_mix: float,
                              wba_config: WBAConfig) -> RefinedGeometry:
