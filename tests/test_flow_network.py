@@ -54,20 +54,22 @@ def test_global_match_finds_a_translation():
     np.testing.assert_allclose(np.asarray(cues)[0, :5, :6, 2], 1.0, atol=1e-5)  # peak correlation
 
 
-def test_shapes_and_ranges_at_odd_sizes():
+@pytest.mark.parametrize("decode_stem", [False, True])
+def test_shapes_and_ranges_at_odd_sizes(decode_stem):
     height, width = 37, 53  # not multiples of the stride (8): padded inside, cropped back
+    config = dataclasses.replace(TINY, decode_stem=decode_stem)
     rng = np.random.default_rng(3)
     images_r = jnp.asarray(rng.random((2, height, width, 3)), jnp.float32)
     images_s = jnp.asarray(rng.random((2, height, width, 3)), jnp.float32)
-    params = FlowNetwork(TINY).init(jax.random.PRNGKey(0), images_r[:1], images_s[:1])
-    flow, conf = predict_flow_and_confidence(TINY, params, images_r, images_s)
+    params = FlowNetwork(config).init(jax.random.PRNGKey(0), images_r[:1], images_s[:1])
+    flow, conf = predict_flow_and_confidence(config, params, images_r, images_s)
     assert flow.shape == (4, height, width, 2) and conf.shape == (4, height, width)
     assert flow.dtype == jnp.float32 and conf.dtype == jnp.float32
     assert np.all(np.isfinite(flow)) and float(conf.min()) >= 0.0 and float(conf.max()) <= 1.0
     assert float(jnp.std(conf)) > 0.0  # a per-pixel confidence, not a constant
     # The batch halves are the two directions: swapping the inputs swaps them.
-    levels = FlowNetwork(TINY).apply(params, images_s, images_r, all_levels=True)
-    assert len(levels) == len(TINY.pyramid_channels)
+    levels = FlowNetwork(config).apply(params, images_s, images_r, all_levels=True)
+    assert len(levels) == len(TINY.pyramid_channels) + decode_stem  # the stem is a level of its own
     assert all(level.flow.shape == (4, height, width, 2) for level in levels)
     swapped_forward, swapped_backward = split_directions(levels[-1])
     np.testing.assert_allclose(np.asarray(swapped_forward.flow), np.asarray(flow[2:]), atol=1e-5)

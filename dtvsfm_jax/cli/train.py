@@ -10,6 +10,7 @@ Each model is its own sub-sub-command, added to :data:`TRAINERS`.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
 from dtvsfm_jax.cli.train_depth import DEPTH_TRAINER
@@ -29,6 +30,8 @@ def _add_flow_arguments(parser) -> None:
     option("--uncertainty-channels", parse_channels, net.uncertainty_channels, "uncertainty decoder channels")
     option("--local-radius", int, net.local_radius, "local correlation radius")
     option("--radius", float, net.mixture.radius, "confidence radius R in pixels")
+    parser.add_argument("--decode-stem", default=None, action=argparse.BooleanOptionalAction,
+                        help=f"also refine the flow at stride 2 on the stem's features (default: {net.decode_stem})")
 
 
 def flow_config_from_args(args, base):
@@ -36,7 +39,7 @@ def flow_config_from_args(args, base):
     mixture = dataclasses.replace(base.network.mixture, **given(radius=args.radius))
     network = dataclasses.replace(base.network, mixture=mixture, **given(
         stem_channels=args.stem_channels, pyramid_channels=args.pyramid_channels, decoder_channels=args.decoder_channels,
-        uncertainty_channels=args.uncertainty_channels, local_radius=args.local_radius))
+        uncertainty_channels=args.uncertainty_channels, local_radius=args.local_radius, decode_stem=args.decode_stem))
     return training_overrides(args, base, network)
 
 

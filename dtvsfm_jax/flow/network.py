@@ -4,7 +4,9 @@ Architecture, for a reference image ``I_r`` and a source image ``I_s``:
 
 1. Feature pyramid. One shared encoder: a stem of stride 2 (``stem_channels``), then
    levels ``l = 1..L`` of stride ``2^(l+1)`` with ``pyramid_channels[l-1]`` channels
-   (each block: two 3x3 convolutions, the first with stride 2). Images are padded at
+   (each block: two 3x3 convolutions, the first with stride 2). With ``decode_stem``
+   the stem's features are a decoded level too (stride 2), otherwise they are not
+   matched on. Images are padded at
    the bottom and right (edge values) to a multiple of ``2^(L+1)`` and every output is
    cropped back, so any size works and pixel coordinates are unchanged.
 2. Global correlation at the coarsest level. With L2-normalised features ``f``,
@@ -26,7 +28,9 @@ Architecture, for a reference image ``I_r`` and a source image ``I_s``:
 Flows inside a level are in that level's pixels; every returned flow is in input
 pixels, ``(dx, dy)``, at the input resolution: ``p_s = p_r + flow(p_r)``, pixel
 ``(i, j)`` centred at ``(x, y) = (j, i)``. As in PDC-Net the finest decoded level has
-stride 4; its flow and logits are upsampled bilinearly to the input resolution.
+stride 4 by default; ``decode_stem`` adds a last refinement at stride 2, on the stem's
+features. The finest level's flow and logits are upsampled bilinearly to the input
+resolution.
 
 Both directions are one batched call: :meth:`FlowNetwork.__call__` encodes ``I_r`` and
 ``I_s`` once and decodes the stacked pairs ``(r, s)`` and ``(s, r)``.
@@ -57,13 +61,14 @@ class FlowNetConfig:
     """Sizes of the network and the constraints of its predictive mixture.
 
     Attributes:
-      stem_channels: channels of the stride-2 stem (not matched on).
+      stem_channels: channels of the stride-2 stem.
       pyramid_channels: channels of the pyramid levels, finest (stride 4) first; the
         number of entries is the number of levels ``L``.
       decoder_channels: hidden channels of each level's flow decoder.
       uncertainty_channels: hidden channels of each level's uncertainty decoder.
       local_radius: ``d`` of the local correlation (``(2d + 1)^2`` displacements).
       mixture: constraints of the Laplace mixture and the confidence radius.
+      decode_stem: also refine at stride 2 on the stem's features (the finest level).
     """
 
     stem_channels: int = 16
@@ -72,6 +77,7 @@ class FlowNetConfig:
     uncertainty_channels: tuple[int, ...] = (24, 16)
     local_radius: int = 3
     mixture: MixtureConfig = MixtureConfig()
+    decode_stem: bool = False
 
     @classmethod
     def from_dict(cls, values: dict) -> FlowNetConfig:
@@ -139,7 +145,7 @@ def global_match(features_r: jnp.ndarray, features_s: jnp.ndarray, temperature: 
 
 
 class FeaturePyramid(nn.Module):
-    """Shared encoder: a stride-2 stem, then a list of feature maps, finest (stride 4) first."""
+    """Shared encoder: the feature maps of the stride-2 stem and of every level, finest first."""
 
     stem_channels: int
     channels: tuple[int, ...]
@@ -151,8 +157,7 @@ class FeaturePyramid(nn.Module):
         for index, channels in enumerate((self.stem_channels,) + self.channels):
             x = nn.leaky_relu(_conv(channels, strides=2)(x), LEAKY_SLOPE)
             x = nn.leaky_relu(_conv(channels)(x), LEAKY_SLOPE)
-            if index > 0:
-                levels.append(x)
+            levels.append(x)
         return levels
 
 
@@ -186,7 +191,7 @@ class FlowNetwork(nn.Module):
 
         Returns one :class:`FlowEstimate` with batch ``2B`` (the first ``B`` entries are
         ``r -> s``, the last ``B`` are ``s -> r``), or with ``all_levels`` a list of them,
-        coarsest level first, each upsampled to the input resolution.
+        one per decoded level, coarsest first, each upsampled to the input resolution.
         """
         config = self.config
         batch, height, width = images_r.shape[:3]
@@ -196,6 +201,10 @@ class FlowNetwork(nn.Module):
         padded_height, padded_width = images.shape[1:3]
 
         pyramid = FeaturePyramid(config.stem_channels, config.pyramid_channels, name="pyramid")(images)
+        # Level l of the decoded list has stride 2^(l + first_level + 1), finest first; the
+        # decoders are named by level of the encoder (decoder_0 at stride 4) and decoder_stem.
+        first_level = 0 if config.decode_stem else 1
+        pyramid = pyramid[first_level:]
         # Pairs (r, s) then (s, r): swap the two halves of the batch for the source side.
         pyramid_s = [jnp.concatenate([f[batch:], f[:batch]], axis=0) for f in pyramid]
 
@@ -215,10 +224,12 @@ class FlowNetwork(nn.Module):
                 local_correlation(features_r, warp_features(features_s, flow), config.local_radius), LEAKY_SLOPE)
             if level == num_levels - 1:
                 cost = jnp.concatenate([cost, global_cues], axis=-1)
+            stride_exponent = level + first_level + 1
+            name = "decoder_stem" if stride_exponent == 1 else f"decoder_{stride_exponent - 2}"
             flow, logits = LevelDecoder(config.decoder_channels, config.uncertainty_channels,
-                                        name=f"decoder_{level}")(cost, features_r, flow, logits)
+                                        name=name)(cost, features_r, flow, logits)
             if all_levels or level == 0:
-                scale = 2.0 ** (level + 2)
+                scale = 2.0 ** stride_exponent
                 estimates.append(FlowEstimate(
                     flow=scale * _upsample(flow, padded_height, padded_width)[:, :height, :width],
                     logits=_upsample(logits, padded_height, padded_width)[:, :height, :width],
