@@ -10,11 +10,24 @@ import pytest
 from dtvsfm_jax.data.images import read_image
 from dtvsfm_jax.data.pairs_file import read_pairs, resize_with_intrinsics
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
-from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels, sampson_error_px
+from dtvsfm_jax.essential_matrix import (
+    essential_from_pose,
+    normalise_pixels,
+    sampson_error_px,
+)
 from dtvsfm_jax.flow import make_flow_backend
+from dtvsfm_jax.flow.classical import ClassicalFlow, ClassicalFlowConfig
 from dtvsfm_jax.flow.confidence import ConfidenceConfig
-from dtvsfm_jax.flow.local_alignment import LocalAlignmentConfig, alignment_hypotheses, sequential_homographies
-from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinement, PrewarpRefinementConfig, apply_homography
+from dtvsfm_jax.flow.local_alignment import (
+    LocalAlignmentConfig,
+    alignment_hypotheses,
+    sequential_homographies,
+)
+from dtvsfm_jax.flow.prewarp_refinement import (
+    PrewarpRefinement,
+    PrewarpRefinementConfig,
+    apply_homography,
+)
 from dtvsfm_jax.flow.sparse_matching import sampson_distance
 from dtvsfm_jax.geometry import pixel_grid
 
@@ -123,6 +136,20 @@ def test_confident_flow_is_accurate_on_a_synthetic_pair(seed):
     assert np.median(error) < 1.0
 
 
+def test_pair_without_dense_support_is_reported_unmatched():
+    # The same pair passes with the default support and fails when the demanded confident
+    # area exceeds what the refined flow reaches (its mean confidence).
+    pair = render_pair(0, SceneConfig(width=160, height=120))
+    matched = ClassicalFlow()(pair.image_r, pair.image_s)
+    support = min(matched.confidence_r.mean(), matched.confidence_s.mean())
+    assert matched.status == "ok" and support > ClassicalFlowConfig().min_dense_support
+    strict = ClassicalFlow(ClassicalFlowConfig(min_dense_support=float(support) + 0.01))(pair.image_r, pair.image_s)
+    assert strict.status.startswith("unmatched") and "dense support" in strict.status
+    assert np.all(strict.confidence_r == 0) and np.all(strict.confidence_s == 0)
+    assert strict.sparse is None
+    np.testing.assert_array_equal(strict.flow_r2s, matched.flow_r2s)
+
+
 def _scannet_pair(index):
     if not SCANNET.is_dir():
         pytest.skip(f"ScanNet sample not found at {SCANNET} (../shared/data/scannet_sample beside the repository)")
@@ -152,3 +179,13 @@ def test_scannet_pair_without_consistent_seeds_is_not_confidently_wrong():
     error = _ground_truth_sampson(K_r, K_s, T, points_r, points_r + prediction.flow_r2s.reshape(-1, 2))
     confident_and_wrong = (prediction.confidence_r.ravel() >= 0.1) & (error > 10.0)
     assert confident_and_wrong.mean() < 0.005
+
+
+def test_scannet_pair_with_a_chance_fundamental_matrix_is_reported_unmatched():
+    # scene0721_00 frames 375/2745: the seeds verify a wrong F, which the dense flow does
+    # not support; its few "confident" pixels were tens of pixels off the true epipolar lines.
+    image_r, image_s, *_ = _scannet_pair(2)
+    prediction = make_flow_backend("classical")(image_r, image_s)
+    assert prediction.status.startswith("unmatched")
+    assert np.all(prediction.confidence_r == 0) and np.all(prediction.confidence_s == 0)
+    assert prediction.sparse is None

@@ -18,11 +18,16 @@ Pipeline for an image pair ``(I_r, I_s)`` (8-bit grey for OpenCV):
    each pass.
 6. Confidence (:mod:`.confidence`): forward-backward, NCC, texture, epipolar agreement
    with ``F`` and visibility.
+7. Dense support: a correct ``F`` of an overlapping pair explains a coherent confident
+   area, a wrong one (seeds verified by chance on repeated or blurred structure) only
+   scattered pixels. The expected confident area, ``mean(c)`` over each image, must
+   reach ``min_dense_support`` in both directions.
 
-Without a verified ``F`` from the seeds the pair is reported as unmatched: the flow is
-plain DIS (identity hypothesis), every confidence is zero, ``sparse`` is None and
-``status`` says why. The backend says it cannot match rather than return confident
-wrong flow. The dense re-estimation of ``F`` never replaces a missing seed ``F``.
+Without a verified ``F`` from the seeds, or without dense support for the final ``F``,
+the pair is reported as unmatched: every confidence is zero, ``sparse`` is None and
+``status`` says why (the flow is plain DIS when the seeds fail, the refined flow when
+the dense support does). The backend says it cannot match rather than return confident wrong
+flow. The dense re-estimation of ``F`` never replaces a missing seed ``F``.
 
 Pixel ``(i, j)`` has its centre at ``(x, y) = (j, i)``, as in OpenCV.
 """
@@ -57,6 +62,9 @@ class ClassicalFlowConfig:
       densification_passes: rounds of step 5 of the module docstring.
       dense_seed_confidence: confidence a dense pixel needs to seed ``F`` or a homography.
       dense_seeds: largest random subset of such pixels used as seeds.
+      min_dense_support: smallest mean confidence, in each direction, of a matched pair
+        (step 7 of the module docstring). On 640x480 ScanNet pairs a wrong ``F`` reached
+        at most 0.004 and a correct one at least 0.012.
     """
 
     matching: SparseMatchingConfig = SparseMatchingConfig()
@@ -68,6 +76,7 @@ class ClassicalFlowConfig:
     densification_passes: int = 1
     dense_seed_confidence: float = 0.5
     dense_seeds: int = 3000
+    min_dense_support: float = 0.007
 
 
 class ClassicalFlow:
@@ -96,10 +105,16 @@ class ClassicalFlow:
             hypotheses = alignment_hypotheses(points_r, points_s, config.dense_alignment)
             flow_r2s, flow_s2r = self.refinement(gray_r, gray_s, hypotheses, fundamental, (flow_r2s, flow_s2r))
             fundamental = self.reestimate_fundamental(gray_r, gray_s, flow_r2s, flow_s2r, fundamental)
-        confidence_r = confidence_factors(gray_r, gray_s, flow_r2s, flow_s2r, fundamental, config.confidence)
-        confidence_s = confidence_factors(gray_s, gray_r, flow_s2r, flow_r2s, fundamental.T, config.confidence)
+        confidence_r = confidence_factors(gray_r, gray_s, flow_r2s, flow_s2r, fundamental, config.confidence).product()
+        confidence_s = confidence_factors(gray_s, gray_r, flow_s2r, flow_r2s, fundamental.T, config.confidence).product()
+        support = min(float(confidence_r.mean()), float(confidence_s.mean()))
+        if support < config.min_dense_support:
+            zero = np.zeros(gray_r.shape, np.float32)
+            return FlowPrediction(flow_r2s, flow_s2r, zero, zero, None,
+                                  f"unmatched, confidence zero: dense support {support:.4f} of F "
+                                  f"(mean confidence) below {config.min_dense_support}")
         weights = np.exp(-np.square(seeds.sampson_px / config.confidence.sigma_epipolar_px))
-        return FlowPrediction(flow_r2s, flow_s2r, confidence_r.product(), confidence_s.product(),
+        return FlowPrediction(flow_r2s, flow_s2r, confidence_r, confidence_s,
                               SparseCorrespondences(seeds.points_r, seeds.points_s, weights))
 
     def dense_seeds(self, gray_r, gray_s, flow_r2s, flow_s2r, fundamental):
