@@ -84,9 +84,15 @@ def synthetic_pair(height, width, seed=0, dtype=jnp.float32):
                 weight_s=weights(), K=K)
 
 
+#: Short cases repeat until their timed calls add up to at least this long (seconds).
+MIN_TIMED_S = 1.0
+
+
 def timed(fn, args, repeats):
     """``(median_ms, compile_s, output, median_cpu_ms)``: the first call compiles, the rest are timed.
 
+    At least ``repeats`` timed calls, more for short calls (until :data:`MIN_TIMED_S`),
+    so that the median of a millisecond case is not a handful of samples.
     ``median_cpu_ms`` is this process's CPU time (all threads) per call, a figure less
     disturbed than wall time when the machine is shared.
     """
@@ -94,7 +100,7 @@ def timed(fn, args, repeats):
     out = jax.block_until_ready(fn(*args))
     compile_s = time.perf_counter() - start
     times, cpu_times = [], []
-    for _ in range(repeats):
+    while len(times) < repeats or sum(times) < MIN_TIMED_S:
         start, cpu_start = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
