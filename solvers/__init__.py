@@ -11,4 +11,5 @@ Imports only JAX (and optimistix / lineax); nothing from :mod:`dtvsfm_jax`.
 * :mod:`solvers.adjoints`: ``Unrolled()`` and ``Implicit()`` differentiation.
 * :mod:`solvers.least_squares`: ``solve(problem, x0, data, solver, adjoint)``.
 * :mod:`solvers.status`: termination codes.
+* :mod:`solvers.compilation`: XLA compiler options for programs containing the solver, ``jit``.
 """
