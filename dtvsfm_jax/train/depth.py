@@ -22,8 +22,8 @@ With ``network.use_wba_depth`` the extra input stands in for the WBA depth: the
 ground-truth depth times ``exp(wba_noise_std * n)``, ``n ~ N(0, 1)`` per pixel, with a
 fraction ``wba_dropout`` of the pixels set to 0 (unknown).
 
-Optimiser: ``optax.chain(clip_by_global_norm, adamw)`` with a linear warm-up and a
-cosine decay to ``final_learning_rate_ratio`` times the peak rate over ``steps``.
+Data split, optimiser (gradient clipping, AdamW, warm-up and cosine schedule) and
+bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
 
 Checkpoints (:mod:`dtvsfm_jax.train.checkpoint`): the state ``{"params", "opt_state",
 "step"}`` and a sidecar with the configuration, the step, the command of every run that
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -43,11 +43,11 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from dtvsfm_jax.data.synthetic import SceneConfig
 from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.metrics.depth import depth_errors
 from dtvsfm_jax.train.flow import PairPool, flip_pair, render_pool
+from dtvsfm_jax.train.schedule import TrainSchedule, make_optimizer
 from dtvsfm_jax.train.training_run import TrainingRun
 from solvers.lie import se3_inverse
 
@@ -58,52 +58,29 @@ VALIDATION_KEY_OFFSET = 1
 
 
 @dataclasses.dataclass(frozen=True)
-class DepthTrainConfig:
-    """Options of :func:`train_depth`; sizes in pixels, learning rates per step."""
+class DepthTrainConfig(TrainSchedule):
+    """Options of :func:`train_depth`; sizes in pixels, learning rates per step.
 
-    network: DepthNetConfig = DepthNetConfig()
-    scene: SceneConfig = SceneConfig(width=96, height=72)
+    The data split, optimiser and bookkeeping fields are :class:`~.schedule.TrainSchedule`'s
+    (with smaller defaults here); ``wba_noise_std`` and ``wba_dropout`` corrupt the
+    ground-truth depth into the proxy WBA depth input (:func:`wba_depth_proxy`).
+    """
+
+    NETWORK_CONFIG: ClassVar[type] = DepthNetConfig
+
     num_train_pairs: int = 64
     num_val_pairs: int = 8
-    train_seed_start: int = 0
-    val_seed_start: int = 1_000_000
-    batch_size: int = 4
     steps: int = 1200
-    learning_rate: float = 2e-3
-    final_learning_rate_ratio: float = 0.05
-    warmup_steps: int = 50
-    weight_decay: float = 1e-4
-    clip_norm: float = 1.0
     eval_every: int = 400
     checkpoint_every: int = 200
-    seed: int = 0
+    network: DepthNetConfig = DepthNetConfig()
     wba_noise_std: float = 0.1
     wba_dropout: float = 0.3
 
     def __post_init__(self):
-        checks = [
-            (self.num_train_pairs >= 1 and self.num_val_pairs >= 1, "num_train_pairs and num_val_pairs must be >= 1"),
-            (self.val_seed_start >= self.train_seed_start + self.num_train_pairs
-             or self.val_seed_start + self.num_val_pairs <= self.train_seed_start,
-             "validation seeds must not overlap the training seeds"),
-            (self.batch_size >= 1 and self.steps >= 1, "batch_size and steps must be >= 1"),
-            (self.learning_rate > 0 and 0 <= self.final_learning_rate_ratio <= 1, "bad learning-rate schedule"),
-            (0 <= self.warmup_steps, "warmup_steps must be non-negative"),
-            (self.weight_decay >= 0 and self.clip_norm > 0, "weight_decay >= 0 and clip_norm > 0 required"),
-            (self.eval_every >= 1 and self.checkpoint_every >= 1, "eval_every and checkpoint_every must be >= 1"),
-            (self.wba_noise_std >= 0 and 0 <= self.wba_dropout < 1, "wba_noise_std >= 0, wba_dropout in [0, 1)"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise InputError(f"invalid DepthTrainConfig: {message}")
-
-    @classmethod
-    def from_dict(cls, values: dict) -> DepthTrainConfig:
-        """Inverse of :func:`dataclasses.asdict` (after a JSON round trip: lists become tuples)."""
-        values = dict(values)
-        network = DepthNetConfig.from_dict(values.pop("network"))
-        scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.pop("scene").items()})
-        return cls(network=network, scene=scene, **values)
+        super().__post_init__()
+        if not (self.wba_noise_std >= 0 and 0 <= self.wba_dropout < 1):
+            raise InputError("invalid DepthTrainConfig: wba_noise_std >= 0, wba_dropout in [0, 1) required")
 
 
 class DepthBatch(NamedTuple):
@@ -165,19 +142,6 @@ def wba_depth_proxy(key: jax.Array, depth_gt: jnp.ndarray, noise_std: float, dro
     noise_key, drop_key = jax.random.split(key)
     noisy = depth_gt * jnp.exp(noise_std * jax.random.normal(noise_key, depth_gt.shape, depth_gt.dtype))
     return jnp.where(jax.random.uniform(drop_key, depth_gt.shape) < dropout, 0.0, noisy)
-
-
-def make_optimizer(config: DepthTrainConfig) -> optax.GradientTransformation:
-    """Gradient clipping then AdamW on a warm-up + cosine schedule."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0 if config.warmup_steps else config.learning_rate,
-        peak_value=config.learning_rate,
-        warmup_steps=config.warmup_steps,
-        decay_steps=max(config.steps, config.warmup_steps + 1),
-        end_value=config.learning_rate * config.final_learning_rate_ratio,
-    )
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm),
-                       optax.adamw(schedule, weight_decay=config.weight_decay))
 
 
 @functools.lru_cache(maxsize=4)

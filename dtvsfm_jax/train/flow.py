@@ -21,8 +21,8 @@ resolution): ``sum_l w_l NLL_l`` with the mixture negative log-likelihood of
 :mod:`dtvsfm_jax.flow.mixture` and ``w_l = level_weight_decay^(L-1-l)`` (the finest
 level has weight 1).
 
-Optimiser: ``optax.chain(clip_by_global_norm, adamw)`` with a linear warm-up followed
-by a cosine decay to ``final_learning_rate_ratio`` times the peak rate over ``steps``.
+Data split, optimiser (gradient clipping, AdamW, warm-up and cosine schedule) and
+bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
 
 Checkpoints (:mod:`dtvsfm_jax.train.checkpoint`): the state ``{"params", "opt_state",
 "step"}`` and a sidecar with the configuration, the step, the command of every run
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +42,6 @@ import optax
 from tqdm import tqdm
 
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
-from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.mixture import (
     confidence,
     mixture_from_logits,
@@ -50,6 +49,7 @@ from dtvsfm_jax.flow.mixture import (
 )
 from dtvsfm_jax.flow.network import FlowNetConfig, FlowNetwork
 from dtvsfm_jax.geometry import induced_flow
+from dtvsfm_jax.train.schedule import TrainSchedule, make_optimizer
 from dtvsfm_jax.train.training_run import TrainingRun
 from solvers.lie import se3_inverse
 
@@ -60,49 +60,19 @@ SPARSIFICATION_FRACTIONS = tuple(np.round(np.arange(0.0, 1.0, 0.05), 2))
 
 
 @dataclasses.dataclass(frozen=True)
-class FlowTrainConfig:
-    """Everything that defines a training run; override the default with ``dataclasses.replace``.
+class FlowTrainConfig(TrainSchedule):
+    """Everything that defines a flow training run; override the default with ``dataclasses.replace``.
 
-    ``steps`` is the total number of optimiser steps (a resumed run continues to it).
-    ``confident_threshold`` separates confident pixels in the validation metrics.
+    The data split, optimiser and bookkeeping fields are :class:`~.schedule.TrainSchedule`'s.
+    ``level_weight_decay`` is the loss weight ratio of each coarser level (module
+    docstring); ``confident_threshold`` separates confident pixels in the validation metrics.
     """
 
+    NETWORK_CONFIG: ClassVar[type] = FlowNetConfig
+
     network: FlowNetConfig = FlowNetConfig()
-    scene: SceneConfig = SceneConfig(width=96, height=72)
-    steps: int = 1500
-    batch_size: int = 4
-    learning_rate: float = 2e-3
-    final_learning_rate_ratio: float = 0.05
-    warmup_steps: int = 50
-    weight_decay: float = 1e-4
-    clip_norm: float = 1.0
     level_weight_decay: float = 0.5
-    num_train_pairs: int = 160
-    train_seed_start: int = 0
-    num_val_pairs: int = 16
-    val_seed_start: int = 1_000_000
-    eval_every: int = 500
-    checkpoint_every: int = 250
     confident_threshold: float = 0.5
-    seed: int = 0
-
-    def __post_init__(self):
-        train = range(self.train_seed_start, self.train_seed_start + self.num_train_pairs)
-        val = range(self.val_seed_start, self.val_seed_start + self.num_val_pairs)
-        if self.num_train_pairs < 1 or self.num_val_pairs < 1 or self.batch_size < 1 or self.steps < 1:
-            raise InputError("steps, batch_size, num_train_pairs and num_val_pairs must be positive")
-        if max(train.start, val.start) < min(train.stop, val.stop):
-            raise InputError(f"training seeds {train} and validation seeds {val} overlap")
-        if self.eval_every < 1 or self.checkpoint_every < 1:
-            raise InputError("eval_every and checkpoint_every must be positive")
-
-    @classmethod
-    def from_dict(cls, values: dict) -> FlowTrainConfig:
-        """Inverse of :func:`dataclasses.asdict` after a JSON round trip (lists become tuples)."""
-        values = dict(values)
-        network = FlowNetConfig.from_dict(values.pop("network"))
-        scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.pop("scene").items()})
-        return cls(network=network, scene=scene, **values)
 
 
 class PairPool(NamedTuple):
@@ -169,19 +139,6 @@ def ground_truth_flows(batch: PairPool):
 
     flow_r2s, flow_s2r, valid_r, valid_s = jax.vmap(one_pair)(batch.K, batch.T_0to1, batch.depths, batch.visible)
     return jnp.concatenate([flow_r2s, flow_s2r]), jnp.concatenate([valid_r, valid_s])
-
-
-def make_optimizer(config: FlowTrainConfig) -> optax.GradientTransformation:
-    """Gradient clipping then AdamW on a warm-up + cosine schedule."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0 if config.warmup_steps else config.learning_rate,
-        peak_value=config.learning_rate,
-        warmup_steps=config.warmup_steps,
-        decay_steps=max(config.steps, config.warmup_steps + 1),
-        end_value=config.learning_rate * config.final_learning_rate_ratio,
-    )
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm),
-                       optax.adamw(schedule, weight_decay=config.weight_decay))
 
 
 def init_train_state(config: FlowTrainConfig) -> dict:
