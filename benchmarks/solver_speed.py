@@ -270,11 +270,12 @@ def run_optimistix(pair, repeats, solver_name, max_steps):
 def optimistix_to_equal_cost(pair, repeats, target_cost, step_ladder, budget_s):
     """Each optimistix solver with ``max_steps`` climbing ``step_ladder`` until its cost is within 0.1% of ours.
 
-    Returns the rows; a solver's last row reached the target unless the ladder or the
-    time budget ran out first (each row says ``reached_target``).
+    Returns the rows; a solver's last row reached the target unless the ladder or its
+    time budget (``budget_s`` per solver) ran out first (each row says ``reached_target``).
     """
-    rows, start = [], time.perf_counter()
+    rows = []
     for solver_name in OPTIMISTIX_SOLVERS:
+        start = time.perf_counter()
         for max_steps in step_ladder:
             row = run_optimistix(pair, repeats, solver_name, max_steps)
             row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))

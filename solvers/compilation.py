@@ -43,13 +43,22 @@ def compiler_options(backend: str | None = None) -> dict:
 
 
 def jit(fun, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)``, with :func:`compiler_options` when called outermost (module docstring)."""
-    outermost = jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
+    """``jax.jit(fun, **jit_kwargs)``, with :func:`compiler_options` when called outermost (module docstring).
+
+    The options are those of the default backend at the first outermost call, not at
+    decoration: decorating at import time must not initialise a backend (which would, for
+    one, make a later ``jax.distributed.initialize()`` fail).
+    """
     nested = jax.jit(fun, **jit_kwargs)
+    outermost = None
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
-        return (nested if traced else outermost)(*args, **kwargs)
+        nonlocal outermost
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs))):
+            return nested(*args, **kwargs)
+        if outermost is None:
+            outermost = jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
+        return outermost(*args, **kwargs)
 
     return call

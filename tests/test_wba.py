@@ -1,6 +1,8 @@
 """The two-view weighted bundle adjustment: accuracy, structure, gradients, robustness."""
 
 import functools
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -292,3 +294,12 @@ def test_cpu_compiler_options_keep_results_and_robustness():
     assert finite(empty) and int(empty.status) == status.NO_DATA
     nested = jax.jit(fast_solve)(s["T_init"], s["flow_r"], s["flow_s"], s["weight_r"], s["weight_s"], s["K"])
     np.testing.assert_allclose(nested.T, plain.T, atol=1e-6)  # inside jit: compiled without the options
+
+
+def test_importing_the_pipeline_initialises_no_backend():
+    """Decorating with ``solvers.compilation.jit`` at import time must leave the backend alone."""
+    code = ("import dtvsfm_jax.pipeline.batched, dtvsfm_jax.pipeline.two_view, dtvsfm_jax.reweighting.training\n"
+            "from jax._src import xla_bridge\n"
+            "print(bool(xla_bridge._backends))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

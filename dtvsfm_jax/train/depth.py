@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import ClassVar, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -65,8 +65,6 @@ class DepthTrainConfig(TrainSchedule):
     (with smaller defaults here); ``wba_noise_std`` and ``wba_dropout`` corrupt the
     ground-truth depth into the proxy WBA depth input (:func:`wba_depth_proxy`).
     """
-
-    NETWORK_CONFIG: ClassVar[type] = DepthNetConfig
 
     num_train_pairs: int = 64
     num_val_pairs: int = 8

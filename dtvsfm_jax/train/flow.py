@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import ClassVar, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,8 +67,6 @@ class FlowTrainConfig(TrainSchedule):
     ``level_weight_decay`` is the loss weight ratio of each coarser level (module
     docstring); ``confident_threshold`` separates confident pixels in the validation metrics.
     """
-
-    NETWORK_CONFIG: ClassVar[type] = FlowNetConfig
 
     network: FlowNetConfig = FlowNetConfig()
     level_weight_decay: float = 0.5

@@ -19,8 +19,6 @@ validation runs every ``eval_every`` steps and a checkpoint is written every
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
-
 import optax
 
 from dtvsfm_jax.data.synthetic import SceneConfig
@@ -29,10 +27,11 @@ from dtvsfm_jax.errors import InputError
 
 @dataclasses.dataclass(frozen=True)
 class TrainSchedule:
-    """The shared settings of a training run (module docstring); models extend it with their own."""
+    """The shared settings of a training run (module docstring).
 
-    #: The configuration class of the model's ``network`` field (set by each model's config).
-    NETWORK_CONFIG: ClassVar[type] = type(None)
+    A model's configuration extends it with its own fields, among them ``network``: the
+    network's configuration, a dataclass with a ``from_dict`` of its own.
+    """
 
     scene: SceneConfig = SceneConfig(width=96, height=72)
     num_train_pairs: int = 160
@@ -71,7 +70,8 @@ class TrainSchedule:
     def from_dict(cls, values: dict):
         """Inverse of :func:`dataclasses.asdict` after a JSON round trip (lists become tuples)."""
         values = dict(values)
-        network = cls.NETWORK_CONFIG.from_dict(values.pop("network"))
+        network_config = type(next(f.default for f in dataclasses.fields(cls) if f.name == "network"))
+        network = network_config.from_dict(values.pop("network"))
         scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.pop("scene").items()})
         return cls(network=network, scene=scene, **values)
 
