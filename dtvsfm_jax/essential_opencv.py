@@ -30,8 +30,10 @@ Steps:
    undefined and the 5-point solver's ``solvePoly`` assertion fires) is a failure.
 
 ``method="poselib"`` uses poselib's LO-RANSAC (``estimate_relative_pose``) where that
-package is installed (an optional estimator, not a dependency); where it is not,
-:func:`estimate_relative_pose_opencv` raises :class:`~dtvsfm_jax.errors.InputError`.
+package is installed (the optional extra ``pip install -e ".[poselib]"``); where it is
+not, :func:`estimate_relative_pose_opencv` raises :class:`~dtvsfm_jax.errors.InputError`.
+Fewer than ``min_points`` poselib inliers (or its zero-translation "no solution") is a
+failure, as for OpenCV.
 """
 
 from __future__ import annotations
@@ -217,6 +219,9 @@ def estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, weights=None,
 
     if config.method == "poselib":
         R, t, inliers = _estimate_poselib(points_r[used], points_s[used], K_r, K_s, config)
+        if int(inliers.sum()) < min_points or not np.linalg.norm(t) > 0 or not np.all(np.isfinite(R)):
+            return failure("poselib", False, f"poselib found no pose with at least {min_points} inliers "
+                                             f"({int(inliers.sum())} inliers)")
         return success("poselib", False, R, t, inliers, int(inliers.sum()), "")
 
     K_0 = (K_r + K_s) / 2.0

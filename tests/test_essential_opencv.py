@@ -152,3 +152,14 @@ def test_poselib_estimator_where_installed(scene):
     _assert_recovers(result, scene)
     assert result.method == "poselib"
 
+
+
+def test_poselib_without_a_pose_is_a_failure_not_nan():
+    """Five random correspondences at a 0.01 px threshold: poselib finds no pose; success False, T finite."""
+    pytest.importorskip("poselib", reason="poselib (the optional extra) is not installed")
+    rng = np.random.default_rng(0)
+    K = np.array([[100.0, 0.0, 48.0], [0.0, 100.0, 36.0], [0.0, 0.0, 1.0]])
+    result = estimate_relative_pose_opencv(rng.uniform(0, 90, (5, 2)), rng.uniform(0, 90, (5, 2)), K, K,
+                                           config=EssentialEstimatorConfig(method="poselib", threshold_px=0.01))
+    assert not result.success and "poselib found no pose" in result.message
+    np.testing.assert_array_equal(result.T_0to1, np.eye(4))

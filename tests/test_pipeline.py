@@ -1,5 +1,7 @@
 """The two-view pipeline's stages, one by one, and composed (dtvsfm_jax.pipeline)."""
 
+import importlib.util
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -147,3 +149,33 @@ def test_bad_inputs_raise_input_error(pair):
         pipeline.run(pair.image_r, pair.image_s[:-2], pair.K, pair.K)
     with pytest.raises(InputError, match="gamma"):
         PipelineConfig(gamma=2.0)
+
+
+def test_ransac_method_choice_reaches_the_estimator(pair):
+    """``ransac_method`` picks the host estimator: USAC_MAGSAC, and poselib where it is installed."""
+    methods = ["usac_magsac"] + (["poselib"] if importlib.util.find_spec("poselib") else [])
+    for method in methods:
+        config = PipelineConfig(ransac_method=method, refinement_iterations=0)
+        result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
+                                                                                  pair.K, pair.K)
+        assert not result.failed and result.flags["ransac_method"] == method
+        errors = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
+        assert errors.rotation < 0.2 and errors.translation < 1.0
+    with pytest.raises(InputError, match="ransac_method must be one of"):
+        PipelineConfig(ransac_method="magic")
+    with pytest.raises(InputError, match="opencv backend"):
+        PipelineConfig(ransac_backend="jax", ransac_method="usac_magsac")
+    if importlib.util.find_spec("poselib") is None:
+        with pytest.raises(InputError, match="optional package poselib"):
+            PipelineConfig(ransac_method="poselib")
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the WBA's joint first steps from depth ones can drag a "
+                                       "nearly exact initial pose far away (README, known limitations)")
+def test_wba_keeps_a_nearly_exact_initial_pose(pair):
+    """USAC_MAGSAC's pose is 0.01 deg off on this pair; 10 WBA iterations from depth ones end 16 deg off."""
+    config = PipelineConfig(ransac_method="usac_magsac", refinement_iterations=0)
+    result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
+                                                                              pair.K, pair.K)
+    assert pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False).rotation < 0.1
+    assert pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False).rotation < 1.0

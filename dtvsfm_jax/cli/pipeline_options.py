@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dtvsfm_jax.pipeline.config import PipelineConfig
+from dtvsfm_jax.pipeline.config import ESTIMATOR_METHODS, PipelineConfig
 
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,6 +19,9 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
                             "(default: %(default)s)")
     group.add_argument("--ransac-backend", default=defaults.ransac_backend, choices=["opencv", "jax"],
                        help="essential-matrix RANSAC implementation (default: %(default)s)")
+    group.add_argument("--ransac-method", default=defaults.ransac_method, choices=list(ESTIMATOR_METHODS),
+                       help="estimator of the opencv RANSAC backend; poselib needs the optional package "
+                            "(default: %(default)s)")
     group.add_argument("--gamma", type=float, default=defaults.gamma, help="confidence threshold (default: %(default)s)")
     group.add_argument("--wba-iterations", type=int, default=defaults.wba_iterations,
                        help="iterations of each bundle adjustment (default: %(default)s)")
@@ -34,7 +37,8 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> PipelineConfig:
     """The :class:`PipelineConfig` the parsed options describe."""
     return PipelineConfig(flow_backend=args.flow_backend, depth_source=args.depth_source,
-                          ransac_backend=args.ransac_backend, gamma=args.gamma, wba_iterations=args.wba_iterations,
+                          ransac_backend=args.ransac_backend, ransac_method=args.ransac_method, gamma=args.gamma,
+                          wba_iterations=args.wba_iterations,
                           refinement_iterations=args.refinement_iterations, rbf_sigma=args.rbf_sigma,
                           use_backward_flow=not args.forward_only, seed=args.ransac_seed)
 

@@ -13,9 +13,14 @@ project's and is marked so below.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 
 from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.essential_opencv import OPENCV_METHODS
 from dtvsfm_jax.pipeline.correspondences import MASK_MODES
+
+#: Estimators of the host ("opencv") RANSAC backend.
+ESTIMATOR_METHODS = (*OPENCV_METHODS, "poselib")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +32,10 @@ class PipelineConfig:
       ransac_backend: "opencv" (``cv2.findEssentialMat`` on the host, with its USAC
         fallback) or "jax" (:mod:`dtvsfm_jax.ransac_jax`, the same code path as the batched
         :func:`dtvsfm_jax.pipeline.batched.estimate_poses`).
+      ransac_method: estimator of the "opencv" backend: a key of
+        :data:`dtvsfm_jax.essential_opencv.OPENCV_METHODS` ("ransac", the paper's, with
+        its USAC_MAGSAC fallback; "usac_magsac", ...) or "poselib" (poselib's LO-RANSAC,
+        the optional extra ``pip install -e ".[poselib]"``).
       ransac_hypotheses: hypotheses of the JAX RANSAC (static: it fixes shapes).
       depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight observed
         it) or "network" (the pose-conditioned depth network of :mod:`dtvsfm_jax.depth`,
@@ -53,6 +62,7 @@ class PipelineConfig:
 
     flow_backend: str = "classical"
     ransac_backend: str = "opencv"
+    ransac_method: str = "ransac"
     ransac_hypotheses: int = 1024
     depth_source: str = "wba"
     gamma: float = 0.1
@@ -74,6 +84,12 @@ class PipelineConfig:
     def __post_init__(self):
         checks = [
             (self.ransac_backend in ("opencv", "jax"), "ransac_backend must be 'opencv' or 'jax'"),
+            (self.ransac_method in ESTIMATOR_METHODS,
+             f"ransac_method must be one of {ESTIMATOR_METHODS}, got {self.ransac_method!r}"),
+            (self.ransac_method != "poselib" or importlib.util.find_spec("poselib") is not None,
+             'ransac_method "poselib" needs the optional package poselib (pip install -e ".[poselib]")'),
+            (self.ransac_backend == "opencv" or self.ransac_method == "ransac",
+             "ransac_method chooses the estimator of the opencv backend; the jax backend has its own"),
             (self.ransac_hypotheses >= 1, "ransac_hypotheses must be at least 1"),
             (self.depth_source in ("wba", "network"), "depth_source must be 'wba' or 'network'"),
             (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),

@@ -99,7 +99,8 @@ class TwoViewSfM:
         self.on_stage = on_stage
         self._depth_model_cache = None
         self.wba_config = WBAConfig(iterations=config.wba_iterations)
-        self.ransac_config = EssentialEstimatorConfig(threshold_px=config.ransac_threshold_px,
+        self.ransac_config = EssentialEstimatorConfig(method=config.ransac_method,
+                                                      threshold_px=config.ransac_threshold_px,
                                                       confidence=config.ransac_confidence)
 
     def run(self, image_r, image_s, K_r, K_s) -> TwoViewResult:
