@@ -100,6 +100,36 @@ def induced_flow(T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray, depth_r: jn
     return pixels_s - grid, valid
 
 
+def triangulate_depth(T: jnp.ndarray, K_a: jnp.ndarray, K_b: jnp.ndarray, pixels_a: jnp.ndarray,
+                      pixels_b: jnp.ndarray, min_depth: float = MIN_DEPTH, max_depth: float = 1e4,
+                      fallback: float = 1.0) -> jnp.ndarray:
+    """Depth in camera ``a`` of each correspondence ``pixels_a <-> pixels_b`` under a known pose.
+
+    ``T`` maps camera ``a`` to camera ``b``. With the ray ``x = K_a^{-1} [p_a; 1]``,
+    ``a = K_b R x`` and ``b = K_b t``, the projection of depth ``Z`` is
+    ``(Z a_xy + b_xy) / (Z a_z + b_z)``; setting it to ``q = p_b`` gives two equations
+    linear in ``Z``, ``Z (a_xy - q a_z) = q b_z - b_xy``, solved in the least-squares sense::
+
+        Z = sum((a_xy - q a_z) * (q b_z - b_xy)) / sum((a_xy - q a_z)^2)
+
+    (the algebraic error, which equals the reprojection error's minimiser when ``q`` lies
+    on the epipolar line). A negative or non-finite ``Z`` (the pair disagrees with ``T``),
+    or a pair without parallax, gives ``fallback``; the rest is clipped to
+    ``[min_depth, max_depth]`` in the unit of ``t``. ``pixels_*`` are ``(..., 2)``; the
+    result has shape ``(...)``.
+    """
+    rays = backproject(K_a, pixels_a, jnp.ones(pixels_a.shape[:-1], pixels_a.dtype))
+    a = rays @ (K_b @ T[:3, :3]).T
+    b = K_b @ T[:3, 3]
+    u = a[..., :2] - pixels_b * a[..., 2:3]
+    v = pixels_b * b[2] - b[:2]
+    denominator = jnp.sum(u * u, axis=-1)
+    has_parallax = denominator > 0
+    depth = jnp.sum(u * v, axis=-1) / jnp.where(has_parallax, denominator, 1.0)
+    ok = has_parallax & jnp.isfinite(depth) & (depth > 0)
+    return jnp.where(ok, jnp.clip(depth, min_depth, max_depth), fallback)
+
+
 def scale_intrinsics(K, old_size: tuple[int, int], new_size: tuple[int, int]):
     """Intrinsics after resizing an image from ``(W, H)`` to ``(W', H')``.
 

@@ -71,7 +71,12 @@ class WBAConfig:
       mode: "fixed" (``lax.scan``, exactly ``iterations``) or "tolerance" (``while_loop``).
       damping: "levenberg_marquardt" (adaptive, steps accepted only if the cost drops) or
         "gauss_newton" (fixed ``initial_damping``, every finite step taken).
-      initial_damping, damping_increase, damping_decrease: the LM schedule.
+      initial_damping, damping_increase, damping_decrease: the LM schedule. A rejected
+        step doubles the damping and an accepted one halves it. The classic x10 / x0.1
+        swings made the solve alternate rejected and accepted steps from a triangulated
+        start and crawl (pose errors still falling after 40 iterations on synthetic
+        pairs); on the benchmark problems of ``benchmarks/solver_speed.py`` both
+        schedules reach the same cost in 10 iterations.
       rtol, atol: convergence test on the cost (see :mod:`solvers.levenberg_marquardt`).
       adjoint: "implicit" or "unrolled" (:mod:`solvers.adjoints`).
       implicit_hessian: "exact" or "gauss_newton" Hessian in the implicit adjoint.
@@ -86,8 +91,8 @@ class WBAConfig:
     mode: str = "fixed"
     damping: str = "levenberg_marquardt"
     initial_damping: float = 1e-4
-    damping_increase: float = 10.0
-    damping_decrease: float = 0.1
+    damping_increase: float = 2.0
+    damping_decrease: float = 0.5
     rtol: float = 1e-10
     atol: float = 0.0
     adjoint: str = "implicit"

@@ -52,6 +52,29 @@ def test_induced_flow_equals_direct_projection(x64):
     np.testing.assert_array_equal(valid, inside.reshape(height, width))
 
 
+def test_triangulate_depth_inverts_the_induced_flow(x64):
+    """Exact induced correspondences give back the depth; noisy ones nearly; a pair that
+    disagrees with T (a negative depth) and one without parallax give the fallback."""
+    rng = np.random.default_rng(2)
+    height, width = 48, 64
+    depth = _smooth_depth(height, width, rng)
+    T = jnp.asarray(lie.se3_exp(jnp.asarray([0.2, -0.05, 0.1, 0.02, -0.05, 0.03])))
+    K_s = jnp.asarray(K * np.array([[1.1], [1.05], [1.0]]))
+    flow, _ = geometry.induced_flow(T, jnp.asarray(K), K_s, jnp.asarray(depth))
+    grid = geometry.pixel_grid(height, width, jnp.float64)
+    np.testing.assert_allclose(geometry.triangulate_depth(T, jnp.asarray(K), K_s, grid, grid + flow), depth,
+                               rtol=1e-9)
+    noisy = grid + flow + rng.normal(0.0, 0.05, flow.shape)
+    relative = np.abs(geometry.triangulate_depth(T, jnp.asarray(K), K_s, grid, noisy) - depth) / depth
+    assert np.median(relative) < 0.02
+    backwards = grid[:2, 0] - 5.0 * flow[:2, 0]  # against the direction of motion: negative depth
+    identity = jnp.eye(4, dtype=jnp.float64)
+    np.testing.assert_array_equal(geometry.triangulate_depth(T, jnp.asarray(K), K_s, grid[:2, 0], backwards,
+                                                             fallback=7.0), [7.0, 7.0])
+    np.testing.assert_array_equal(geometry.triangulate_depth(identity, jnp.asarray(K), jnp.asarray(K), grid[0],
+                                                             grid[0], fallback=7.0), np.full(width, 7.0))
+
+
 def test_induced_flow_marks_points_behind_the_camera():
     depth = jnp.ones((8, 10))
     T = jnp.eye(4).at[2, 3].set(-2.0)  # moves every point behind the source camera

@@ -1,7 +1,9 @@
 """The bundle adjustment and its refinement rounds, as one jit-compiled JAX function.
 
 Round 0 is the weighted bundle adjustment of the predicted flow with weights
-``w = m * c``; rounds ``1..N`` first refine both directions through the induced flow of
+``w = m * c``, its depths started by triangulating every site at the RANSAC pose
+(``depth_start="triangulated"``, :func:`dtvsfm_jax.geometry.triangulate_depth`) or at
+ones (``"ones"``, the paper's start); rounds ``1..N`` first refine both directions through the induced flow of
 the previous round's ``(T, Z_r, Z_s)`` (:mod:`.refinement`) and then run the bundle
 adjustment again, warm-started from the previous solution. The rounds are a
 ``lax.scan``, so the solver is compiled once whatever ``N`` is.
@@ -23,7 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.geometry import pixel_grid
+from dtvsfm_jax.geometry import pixel_grid, triangulate_depth
 from dtvsfm_jax.pipeline.refinement import refine_direction
 from dtvsfm_jax.wba import WBAConfig, solve_wba
 from solvers.compilation import jit as solver_jit
@@ -56,10 +58,15 @@ def _sites(flow, weight, extra_pixels, extra_targets, extra_weights):
             jnp.concatenate([weight.reshape(-1), extra_weights]))
 
 
-@partial(solver_jit, static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config"))
+#: Starts of the first bundle adjustment's depths.
+DEPTH_STARTS = ("triangulated", "ones")
+
+
+@partial(solver_jit,
+         static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config", "depth_start"))
 def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, extra_r, extra_s,
                              refinement_iterations: int, rbf_sigma: float, flow_mix: float,
-                             wba_config: WBAConfig) -> RefinedGeometry:
+                             wba_config: WBAConfig, depth_start: str = "triangulated") -> RefinedGeometry:
     """WBA, then ``refinement_iterations`` rounds of induced-flow refinement and WBA.
 
     Args:
@@ -68,7 +75,10 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
       weight_r, weight_s: ``(H, W)`` initial weights ``m * c``.
       extra_r, extra_s: ``(pixels (M, 2), targets (M, 2), weights (M,))`` extra sites of
         each direction (``M`` may be 0).
+      depth_start: "triangulated" or "ones" (module docstring).
     """
+    if depth_start not in DEPTH_STARTS:
+        raise ValueError(f"depth_start must be one of {DEPTH_STARTS}, got {depth_start!r}")
     height, width = weight_r.shape
     n_dense = height * width
     dtype = flow_r2s.dtype
@@ -89,7 +99,16 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
         observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
         return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
 
-    carry0 = (T_init.astype(dtype), jnp.ones((n_r,), dtype), jnp.ones((n_s,), dtype))
+    T_init = T_init.astype(dtype)
+    if depth_start == "triangulated":  # at |t| = 1, the scale the bundle adjustment works in
+        T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(dtype).tiny))
+        start_r = _sites(flow_r2s, weight_r, *extra_r)
+        start_s = _sites(flow_s2r, weight_s, *extra_s)
+        depth_r0 = triangulate_depth(T_unit, K_r, K_s, start_r[0], start_r[1])
+        depth_s0 = triangulate_depth(se3_inverse(T_unit), K_s, K_r, start_s[0], start_s[1])
+    else:
+        depth_r0, depth_s0 = jnp.ones((n_r,), dtype), jnp.ones((n_s,), dtype)
+    carry0 = (T_init, depth_r0, depth_s0)
     (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(
         one_round, carry0, jnp.arange(refinement_iterations + 1))
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)

@@ -17,6 +17,7 @@ import importlib.util
 
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.essential_opencv import OPENCV_METHODS
+from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
 from dtvsfm_jax.pipeline.correspondences import MASK_MODES
 
 #: Estimators of the host ("opencv") RANSAC backend.
@@ -53,6 +54,9 @@ class PipelineConfig:
       use_backward_flow: also use the source-to-reference flow in RANSAC and the WBA.
       use_sparse_matches: add the flow backend's sparse matches as extra WBA sites.
       wba_iterations: Levenberg-Marquardt iterations of each bundle adjustment.
+      wba_depth_start: depths of the first bundle adjustment: "triangulated" (every site
+        triangulated at the RANSAC pose; project default) or "ones" (the paper's start,
+        from which the first joint steps can drag even a nearly exact pose away; README).
       refinement_iterations: rounds of induced-flow refinement after the first WBA.
       rbf_sigma: width (px) of the RBF re-weighting ``exp(-|y - y_ind|^2 / (2 sigma^2))``
         (project default).
@@ -76,6 +80,7 @@ class PipelineConfig:
     use_backward_flow: bool = True
     use_sparse_matches: bool = True
     wba_iterations: int = 10
+    wba_depth_start: str = "triangulated"
     refinement_iterations: int = 4
     rbf_sigma: float = 2.0
     flow_mix: float = 0.5
@@ -101,6 +106,7 @@ class PipelineConfig:
             (self.samples_per_cell >= 1, "samples_per_cell must be at least 1"),
             (self.min_correspondences >= 8, "min_correspondences must be at least 8"),
             (self.wba_iterations >= 1, "wba_iterations must be at least 1"),
+            (self.wba_depth_start in DEPTH_STARTS, f"wba_depth_start must be one of {DEPTH_STARTS}"),
             (self.refinement_iterations >= 0, "refinement_iterations must be non-negative"),
             (self.rbf_sigma > 0, "rbf_sigma must be positive"),
             (0.0 <= self.flow_mix <= 1.0, "flow_mix must lie in [0, 1]"),

@@ -92,7 +92,8 @@ def estimate_pose_from_flow(flow_r2s, flow_s2r, confidence_r, confidence_s, K_r,
     geometry = bundle_adjust_and_refine(T0, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, empty, empty,
                                         refinement_iterations=config.refinement_iterations,
                                         rbf_sigma=config.rbf_sigma, flow_mix=config.flow_mix,
-                                        wba_config=WBAConfig(iterations=config.wba_iterations))
+                                        wba_config=WBAConfig(iterations=config.wba_iterations),
+                                        depth_start=config.wba_depth_start)
     enough = jnp.sum(weight_r > 0) + jnp.sum(weight_s > 0) >= config.min_correspondences
     success = ransac.success & enough & jnp.all(jnp.isfinite(geometry.T))
     eye = jnp.eye(4, dtype=dtype)

@@ -185,7 +185,8 @@ class TwoViewSfM:
                 T0, jnp.asarray(flow.flow_r2s), jnp.asarray(flow.flow_s2r), jnp.asarray(weight_r),
                 jnp.asarray(weight_s), Kr, Ks, as_sites(extra_r), as_sites(extra_s),
                 refinement_iterations=config.refinement_iterations, rbf_sigma=config.rbf_sigma,
-                flow_mix=config.flow_mix, wba_config=self.wba_config)
+                flow_mix=config.flow_mix, wba_config=self.wba_config,
+                depth_start=config.wba_depth_start)
             geometry = jax.device_get(geometry)
         history = tuple(
             IterationRecord(k, np.asarray(geometry.history.T[k], np.float64), float(geometry.history.cost[k]),
