@@ -14,7 +14,8 @@ post-flow stages are run in every configuration of the table:
   and as their peer the best row without refinement but with the solver budget of all five
   bundle adjustments (``5 x wba_iterations`` iterations in one WBA): a gain of the
   refinement rows over it is the refinement's, not that of a longer solve; and the best
-  row with the paper's start of the depths (ones) instead of the triangulated one;
+  row with one start of the depths (the paper's ones, or the triangulation) instead of the
+  default's two;
 
 and, in the same run, baselines that need no flow: SIFT (4096, ratio 0.8) with OpenCV's
 essential-matrix RANSAC and with USAC_MAGSAC, and SIFT with poselib where it is installed.
@@ -144,9 +145,10 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     budget = (REFINEMENT_ROUNDS + 1) * base.wba_iterations
     longer = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_iterations=budget))
     add_row(f"{best_name}, 0 refinement iterations, {budget} WBA iterations", longer, lambda p: p[1][0])
-    # The paper's start of the depths (ones) instead of the triangulated one.
-    paper_start = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_depth_start="ones"))
-    add_row(f"{best_name}, 0 refinement iterations, depths started at ones", paper_start, lambda p: p[1][0])
+    # One start of the depths instead of the default's two (the paper's ones, and the triangulation).
+    for start in ("ones", "triangulated"):
+        single = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_depth_start=start))
+        add_row(f"{best_name}, 0 refinement iterations, depths started {start}", single, lambda p: p[1][0])
 
     for label, method in (("SIFT + OpenCV RANSAC", "ransac"), ("SIFT + OpenCV USAC_MAGSAC", "usac_magsac"),
                           ("SIFT + poselib", "poselib")):

@@ -172,8 +172,9 @@ def test_ransac_method_choice_reaches_the_estimator(pair):
 
 def test_wba_keeps_a_nearly_exact_initial_pose(pair):
     """USAC_MAGSAC's pose is 0.01 deg off on this pair. From depth ones (the paper's start) 10
-    iterations used to end 16 deg off; from the triangulated start they stay within 0.2 deg."""
-    for start, bound in (("triangulated", 0.2), ("ones", None)):
+    iterations end 16 deg off; from the triangulated start, and so with the default "both"
+    (which keeps the lower final cost), they stay within 0.2 deg."""
+    for start, bound in (("both", 0.2), ("triangulated", 0.2), ("ones", None)):
         config = PipelineConfig(ransac_method="usac_magsac", refinement_iterations=0, wba_depth_start=start)
         result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
                                                                                   pair.K, pair.K)

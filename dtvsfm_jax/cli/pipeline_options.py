@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
 from dtvsfm_jax.pipeline.config import ESTIMATOR_METHODS, PipelineConfig
 
 
@@ -25,6 +26,9 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--gamma", type=float, default=defaults.gamma, help="confidence threshold (default: %(default)s)")
     group.add_argument("--wba-iterations", type=int, default=defaults.wba_iterations,
                        help="iterations of each bundle adjustment (default: %(default)s)")
+    group.add_argument("--wba-depth-start", default=defaults.wba_depth_start, choices=list(DEPTH_STARTS),
+                       help="depths of the first bundle adjustment: both starts (lower cost wins), triangulated "
+                            "at the RANSAC pose, or ones as in the paper (default: %(default)s)")
     group.add_argument("--refinement-iterations", type=int, default=defaults.refinement_iterations,
                        help="induced-flow refinement rounds (default: %(default)s)")
     group.add_argument("--rbf-sigma", type=float, default=defaults.rbf_sigma,
@@ -38,7 +42,7 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
     """The :class:`PipelineConfig` the parsed options describe."""
     return PipelineConfig(flow_backend=args.flow_backend, depth_source=args.depth_source,
                           ransac_backend=args.ransac_backend, ransac_method=args.ransac_method, gamma=args.gamma,
-                          wba_iterations=args.wba_iterations,
+                          wba_iterations=args.wba_iterations, wba_depth_start=args.wba_depth_start,
                           refinement_iterations=args.refinement_iterations, rbf_sigma=args.rbf_sigma,
                           use_backward_flow=not args.forward_only, seed=args.ransac_seed)
 

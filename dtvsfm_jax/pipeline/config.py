@@ -54,9 +54,10 @@ class PipelineConfig:
       use_backward_flow: also use the source-to-reference flow in RANSAC and the WBA.
       use_sparse_matches: add the flow backend's sparse matches as extra WBA sites.
       wba_iterations: Levenberg-Marquardt iterations of each bundle adjustment.
-      wba_depth_start: depths of the first bundle adjustment: "triangulated" (every site
-        triangulated at the RANSAC pose; project default) or "ones" (the paper's start,
-        from which the first joint steps can drag even a nearly exact pose away; README).
+      wba_depth_start: depths of the first bundle adjustment: "both" (project default:
+        run it from "triangulated" and from "ones" and keep the lower final cost),
+        "triangulated" (every site triangulated at the RANSAC pose) or "ones" (the
+        paper's start); see :mod:`dtvsfm_jax.pipeline.bundle_refinement`.
       refinement_iterations: rounds of induced-flow refinement after the first WBA.
       rbf_sigma: width (px) of the RBF re-weighting ``exp(-|y - y_ind|^2 / (2 sigma^2))``
         (project default).
@@ -80,7 +81,7 @@ class PipelineConfig:
     use_backward_flow: bool = True
     use_sparse_matches: bool = True
     wba_iterations: int = 10
-    wba_depth_start: str = "triangulated"
+    wba_depth_start: str = "both"
     refinement_iterations: int = 4
     rbf_sigma: float = 2.0
     flow_mix: float = 0.5
