@@ -172,7 +172,7 @@ def test_ransac_method_choice_reaches_the_estimator(pair):
 
 def test_wba_keeps_a_nearly_exact_initial_pose(pair):
     """USAC_MAGSAC's pose is 0.01 deg off on this pair. From depth ones (the paper's start) 10
-    iterations end 16 deg off; from the triangulated start, and so with the default "both"
+    iterations end 20 deg off; from the triangulated start, and so with the default "both"
     (which keeps the lower final cost), they stay within 0.2 deg."""
     for start, bound in (("both", 0.2), ("triangulated", 0.2), ("ones", None)):
         config = PipelineConfig(ransac_method="usac_magsac", refinement_iterations=0, wba_depth_start=start)
