@@ -58,4 +58,5 @@ __all__ = [
     "rotation_translation",
     "translation_angle_error",
     "umeyama_alignment",
+    "valid_depth_mask",
 ]
