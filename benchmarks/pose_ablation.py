@@ -16,6 +16,14 @@ post-flow stages are run in every configuration of the table:
   refinement rows over it is the refinement's, not that of a longer solve; and the best
   row with one start of the depths (the paper's ones, or the triangulation) instead of the
   default's two;
+* the best row under the RANSAC seeds ``RANSAC_SEEDS`` (``ransac_seed_spread``: AUC mean,
+  min and max over them): the RANSAC sample is random, and on the 15 ScanNet pairs the seed
+  alone moves AUC@5 by several points, so a difference between rows smaller than this
+  spread is not evidence;
+* on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
+  confidence multiplied by ``exp(-|Y - Y_true|^2 / (2 sigma^2))`` (``rbf_sigma``, and 0
+  where the true flow leaves the other view), the weights a perfect induced flow would give
+  (the RANSAC sample and the mask see them too: a generous ceiling);
 
 and, in the same run, baselines that need no flow: SIFT (4096, ratio 0.8) with OpenCV's
 essential-matrix RANSAC and with USAC_MAGSAC, and SIFT with poselib where it is installed.
@@ -37,11 +45,11 @@ from pathlib import Path
 import numpy as np
 
 from dtvsfm_jax.data.pairs_file import read_pairs
-from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
+from dtvsfm_jax.data.synthetic import SceneConfig, SyntheticPair, render_pair
 from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig
 from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.evaluation.sift_baseline import SiftBaselineConfig, SiftEssentialBaseline
-from dtvsfm_jax.flow.base import make_flow_backend
+from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 
@@ -51,6 +59,7 @@ DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
 SYNTHETIC_SEED0 = 3_000_000
 #: Refinement rounds of the refinement rows (the paper's 4).
 REFINEMENT_ROUNDS = 4
+RANSAC_SEEDS = (0, 1, 2, 3, 4, 5)
 MASKS = {"RANSAC": "ransac", "confidence": "confidence", "confidence + RANSAC": "confidence_and_ransac"}
 
 
@@ -64,13 +73,23 @@ class PrecomputedFlow:
         return self.prediction
 
 
-def synthetic_samples(count: int, size: tuple[int, int]) -> list[PairSample]:
-    samples = []
-    for k in range(count):
-        pair = render_pair(SYNTHETIC_SEED0 + k, SceneConfig(width=size[0], height=size[1]))
-        samples.append(PairSample(f"synthetic_{k}_0", f"synthetic_{k}_1", pair.image_r, pair.image_s, pair.K, pair.K,
-                                  pair.T_0to1))
-    return samples
+def synthetic_samples(count: int, size: tuple[int, int]) -> tuple[list[PairSample], list[SyntheticPair]]:
+    """The held-out pairs as the estimator sees them, and as rendered (with their true flow)."""
+    pairs = [render_pair(SYNTHETIC_SEED0 + k, SceneConfig(width=size[0], height=size[1])) for k in range(count)]
+    samples = [PairSample(f"synthetic_{k}_0", f"synthetic_{k}_1", pair.image_r, pair.image_s, pair.K, pair.K,
+                          pair.T_0to1) for k, pair in enumerate(pairs)]
+    return samples, pairs
+
+
+def oracle_reweighted(flow: FlowPrediction, truth: SyntheticPair, sigma: float) -> FlowPrediction:
+    """``flow`` with each confidence times the RBF of its true error (module docstring)."""
+    def weight(estimate, true_flow, valid):
+        error_sq = np.sum(np.square(estimate - true_flow), axis=-1)
+        return valid * np.exp(-error_sq / (2.0 * sigma ** 2))
+
+    return dataclasses.replace(
+        flow, confidence_r=flow.confidence_r * weight(flow.flow_r2s, truth.flow_r2s, truth.valid_r),
+        confidence_s=flow.confidence_s * weight(flow.flow_s2r, truth.flow_s2r, truth.valid_s))
 
 
 def scannet_samples(folder: Path, limit: int | None) -> list[PairSample]:
@@ -93,7 +112,9 @@ def _errors(T, T_gt) -> tuple[float, float]:
     return float(error.rotation), float(error.translation)
 
 
-def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConfig) -> dict:
+def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConfig,
+                truths: list[SyntheticPair] | None = None) -> dict:
+    """Every row on ``samples``; with ``truths`` (the rendered pairs), the oracle row too."""
     backend = make_flow_backend(backend_name)
     flows, flow_ms = [], []
     for sample in samples:
@@ -103,7 +124,7 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     failure = (FAILED_ERROR_DEG, FAILED_ERROR_DEG)
     rows = []
 
-    def run_rows(config: PipelineConfig):
+    def run_rows(config: PipelineConfig, flows=flows):
         """Per pair: (errors of the RANSAC pose, errors of each round's pose) or None when failed."""
         out = []
         for sample, flow in zip(samples, flows):
@@ -149,6 +170,21 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     for start in ("ones", "triangulated"):
         single = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_depth_start=start))
         add_row(f"{best_name}, 0 refinement iterations, depths started {start}", single, lambda p: p[1][0])
+    unrefined = dataclasses.replace(refined_config, refinement_iterations=0)
+    seed_rows = []
+    for seed in RANSAC_SEEDS:
+        add_row(f"{best_name}, 0 refinement iterations, RANSAC seed {seed}",
+                run_rows(dataclasses.replace(unrefined, seed=seed)), lambda p: p[1][0])
+        seed_rows.append(rows[-1])
+    spread = {key: {"mean": float(np.mean([r[key] for r in seed_rows])), "min": min(r[key] for r in seed_rows),
+                    "max": max(r[key] for r in seed_rows)}
+              for key in ("auc@5", "auc@10", "auc@20", "mean_rotation_error_deg", "mean_translation_error_deg")}
+    print("  RANSAC seed spread of the best row: " + ", ".join(
+        f"{key} {v['mean']:.3f} ({v['min']:.3f} to {v['max']:.3f})" for key, v in spread.items()), flush=True)
+    if truths is not None:
+        oracle_flows = [oracle_reweighted(flow, truth, base.rbf_sigma) for flow, truth in zip(flows, truths)]
+        add_row(f"{best_name}, 0 refinement iterations, oracle re-weighting", run_rows(unrefined, oracle_flows),
+                lambda p: p[1][0])
 
     for label, method in (("SIFT + OpenCV RANSAC", "ransac"), ("SIFT + OpenCV USAC_MAGSAC", "usac_magsac"),
                           ("SIFT + poselib", "poselib")):
@@ -164,7 +200,7 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
         add_row(label, [None if e.failed else _errors(e.T_0to1, s.T_0to1) for e, s in zip(estimates, samples)],
                 lambda errors: errors)
     return {"rows": rows, "flow_backend": backend_name, "median_flow_ms": float(np.median(flow_ms)),
-            "best_wba_row": best_name}
+            "best_wba_row": best_name, "ransac_seed_spread": {"seeds": list(RANSAC_SEEDS), **spread}}
 
 
 def main(argv=None) -> int:
@@ -183,8 +219,8 @@ def main(argv=None) -> int:
               "config": dataclasses.asdict(base), "datasets": {}}
     if args.only in (None, "synthetic"):
         print(f"(a) synthetic: {count} pairs at {args.synthetic_size[0]}x{args.synthetic_size[1]}", flush=True)
-        report["datasets"]["synthetic"] = run_dataset(synthetic_samples(count, tuple(args.synthetic_size)),
-                                                      args.flow_backend, base)
+        samples, truths = synthetic_samples(count, tuple(args.synthetic_size))
+        report["datasets"]["synthetic"] = run_dataset(samples, args.flow_backend, base, truths)
     if args.only == "synthetic":
         print("(b) ScanNet sample skipped: --only synthetic", flush=True)
     elif (args.scannet / "pairs_with_gt.txt").exists():

@@ -59,12 +59,16 @@ class ClassicalFlowConfig:
       dense_alignment: local homographies from confident dense pixels (densification).
       refinement: pre-warped DIS and per-pixel selection.
       confidence: scales of the confidence factors.
-      densification_passes: rounds of step 5 of the module docstring.
+      densification_passes: rounds of step 5 of the module docstring. With four (the
+        default) the classical backend confidently matches 5.1% of the ScanNet sample's
+        pixels at a median epipolar error of 1.82 px under the true pose, against 4.1% at
+        2.07 px with one, at about twice the time (``benchmarks/flow_quality.py``).
       dense_seed_confidence: confidence a dense pixel needs to seed ``F`` or a homography.
       dense_seeds: largest random subset of such pixels used as seeds.
       min_dense_support: smallest mean confidence, in each direction, of a matched pair
-        (step 7 of the module docstring). On 640x480 ScanNet pairs a wrong ``F`` reached
-        at most 0.004 and a correct one at least 0.012.
+        (step 7 of the module docstring). On the 640x480 ScanNet sample a wrong ``F``
+        reached at most 0.0046 and a correct one at least 0.0156; the default lies
+        near their geometric mean.
     """
 
     matching: SparseMatchingConfig = SparseMatchingConfig()
@@ -73,10 +77,10 @@ class ClassicalFlowConfig:
         max_hypotheses=8, ransac_threshold_px=2.0, min_inliers=30, neighbours=60)
     refinement: PrewarpRefinementConfig = PrewarpRefinementConfig()
     confidence: ConfidenceConfig = ConfidenceConfig()
-    densification_passes: int = 1
+    densification_passes: int = 4
     dense_seed_confidence: float = 0.5
     dense_seeds: int = 3000
-    min_dense_support: float = 0.007
+    min_dense_support: float = 0.009
 
 
 class ClassicalFlow:
