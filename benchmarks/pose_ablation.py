@@ -16,10 +16,12 @@ post-flow stages are run in every configuration of the table:
   refinement rows over it is the refinement's, not that of a longer solve; and the best
   row with one start of the depths (the paper's ones, or the triangulation) instead of the
   default's two;
-* the best row under the RANSAC seeds ``RANSAC_SEEDS`` (``ransac_seed_spread``: AUC mean,
-  min and max over them): the RANSAC sample is random, and on the 15 ScanNet pairs the seed
-  alone moves AUC@5 by several points, so a difference between rows smaller than this
-  spread is not evidence;
+* the best row, without and with refinement, under the RANSAC seeds ``RANSAC_SEEDS``
+  (``ransac_seed_spread``: mean, min and max over them of the AUCs and mean errors, and
+  each seed's change of the mean errors through refinement): the RANSAC sample is
+  random, and on the 15 ScanNet pairs the seed alone moves AUC@5 by several points, so a
+  difference between rows smaller than this spread is not evidence;
+* the best row with poselib's LO-RANSAC as the estimator, where poselib is installed;
 * on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
   confidence multiplied by ``exp(-|Y - Y_true|^2 / (2 sigma^2))`` (``rbf_sigma``, and 0
   where the true flow leaves the other view), the weights a perfect induced flow would give
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import json
 import sys
 import time
@@ -171,16 +174,28 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
         single = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_depth_start=start))
         add_row(f"{best_name}, 0 refinement iterations, depths started {start}", single, lambda p: p[1][0])
     unrefined = dataclasses.replace(refined_config, refinement_iterations=0)
-    seed_rows = []
+    seed_rows, change = [], {"rotation": [], "translation": []}
     for seed in RANSAC_SEEDS:
-        add_row(f"{best_name}, 0 refinement iterations, RANSAC seed {seed}",
-                run_rows(dataclasses.replace(unrefined, seed=seed)), lambda p: p[1][0])
+        per_pair = refined if seed == base.seed else run_rows(dataclasses.replace(refined_config, seed=seed))
+        add_row(f"{best_name}, 0 refinement iterations, RANSAC seed {seed}", per_pair, lambda p: p[1][0])
         seed_rows.append(rows[-1])
+        add_row(f"{best_name}, {REFINEMENT_ROUNDS} refinement iterations, RANSAC seed {seed}", per_pair,
+                lambda p: p[1][-1])
+        for axis in change:
+            key = f"mean_{axis}_error_deg"
+            change[axis].append(100.0 * (rows[-1][key] / seed_rows[-1][key] - 1.0))
     spread = {key: {"mean": float(np.mean([r[key] for r in seed_rows])), "min": min(r[key] for r in seed_rows),
                     "max": max(r[key] for r in seed_rows)}
               for key in ("auc@5", "auc@10", "auc@20", "mean_rotation_error_deg", "mean_translation_error_deg")}
+    spread["refinement_change_pct"] = change
     print("  RANSAC seed spread of the best row: " + ", ".join(
-        f"{key} {v['mean']:.3f} ({v['min']:.3f} to {v['max']:.3f})" for key, v in spread.items()), flush=True)
+        f"{key} {v['mean']:.3f} ({v['min']:.3f} to {v['max']:.3f})" for key, v in spread.items() if "mean" in v), flush=True)
+    print(f"  change of the mean errors after {REFINEMENT_ROUNDS} refinement iterations, per seed: rotation "
+          + " ".join(f"{c:+.1f}%" for c in change["rotation"]) + ", translation "
+          + " ".join(f"{c:+.1f}%" for c in change["translation"]), flush=True)
+    if importlib.util.find_spec("poselib") is not None:
+        add_row(f"{best_name}, 0 refinement iterations, poselib estimator",
+                run_rows(dataclasses.replace(unrefined, ransac_method="poselib")), lambda p: p[1][0])
     if truths is not None:
         oracle_flows = [oracle_reweighted(flow, truth, base.rbf_sigma) for flow, truth in zip(flows, truths)]
         add_row(f"{best_name}, 0 refinement iterations, oracle re-weighting", run_rows(unrefined, oracle_flows),
@@ -189,9 +204,7 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     for label, method in (("SIFT + OpenCV RANSAC", "ransac"), ("SIFT + OpenCV USAC_MAGSAC", "usac_magsac"),
                           ("SIFT + poselib", "poselib")):
         if method == "poselib":
-            try:
-                import poselib  # noqa: F401
-            except ImportError:
+            if importlib.util.find_spec("poselib") is None:
                 rows.append({"method": label, "unavailable": "poselib is not installed"})
                 print(f"  {label}: unavailable (poselib is not installed)")
                 continue
