@@ -4,6 +4,8 @@ The last stage of the JAX essential-matrix RANSAC (:mod:`dtvsfm_jax.ransac_jax`)
 linear 8-point estimate, even from all inliers, is not the minimiser of the geometric
 error once it is projected onto the essential manifold, so the pose is polished by
 Levenberg-Marquardt directly on the manifold of relative poses with unit translation.
+:func:`polish_relative_pose` applies the same polish to a host estimate (OpenCV's
+RANSAC keeps the best minimal-sample pose without any local optimisation).
 
 Parameters: ``R in SO(3)`` and ``t in S^2`` (``||t|| = 1``), five degrees of freedom.
 The tangent vector is ``delta = (v, w)``, translation part first as in :mod:`solvers.lie`:
@@ -29,10 +31,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from dtvsfm_jax.essential_matrix import essential_from_pose, sampson_error_px, sampson_terms
+from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
 from solvers.lie import so3_exp
 
+#: Host correspondences are padded (with weight 0) to a multiple of this, so that
+#: :func:`polish_relative_pose` compiles once per size bucket, not once per count.
+POLISH_BUCKET = 1024
 #: Initial Levenberg-Marquardt damping (relative to the diagonal of ``J^T J``).
 INITIAL_DAMPING = 1e-3
 #: Factor applied to the damping after an accepted step.
@@ -111,3 +117,37 @@ def refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterati
     state = (R, t, msac_cost(R, t), jnp.asarray(INITIAL_DAMPING, dtype))
     R, t, cost, _ = jax.lax.fori_loop(0, iterations, step, state)
     return R, t, cost
+
+
+_refine_jit = jax.jit(refine_pose_sampson, static_argnames="iterations")
+
+
+def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: float, iterations: int):
+    """:func:`refine_pose_sampson` of a host pose on pixel correspondences (equal weights).
+
+    Args:
+      T_0to1: ``(4, 4)`` initial pose with ``||t|| = 1`` (an OpenCV RANSAC estimate).
+      points_r, points_s: ``(N, 2)`` pixels ``(x, y)`` of the correspondences.
+      K_r, K_s: ``(3, 3)`` intrinsics.
+      threshold_px: inlier threshold of the truncated (MSAC) cost, pixels.
+      iterations: Levenberg-Marquardt iterations (0 returns the pose unchanged).
+
+    Returns:
+      ``(T (4, 4) float64, inliers (N,) bool)``: the polished pose, whose MSAC cost is
+      never higher than the start's, and the correspondences within ``threshold_px`` of it.
+    """
+    points_r, points_s = np.asarray(points_r, np.float32), np.asarray(points_s, np.float32)
+    count = len(points_r)
+    size = max(POLISH_BUCKET, -(-count // POLISH_BUCKET) * POLISH_BUCKET)
+    pad = lambda points: np.concatenate([points, np.zeros((size - count, 2), np.float32)])  # noqa: E731
+    weights = np.zeros(size, np.float32)
+    weights[:count] = 1.0
+    K_r, K_s = jnp.asarray(K_r, jnp.float32), jnp.asarray(K_s, jnp.float32)
+    x_r, x_s = normalise_pixels(K_r, jnp.asarray(pad(points_r))), normalise_pixels(K_s, jnp.asarray(pad(points_s)))
+    T = np.array(T_0to1, np.float64)
+    R, t = jnp.asarray(T[:3, :3], jnp.float32), jnp.asarray(T[:3, 3], jnp.float32)
+    if iterations > 0:
+        R, t, _ = _refine_jit(R, t, x_r, x_s, K_r, K_s, jnp.asarray(weights), threshold_px, iterations=iterations)
+        T[:3, :3], T[:3, 3] = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    error_sq = np.asarray(sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s))[:count]
+    return T, error_sq < threshold_px ** 2

@@ -185,3 +185,19 @@ def test_wba_keeps_a_nearly_exact_initial_pose(pair):
             assert errors.rotation < bound and errors.translation < 1.0
     with pytest.raises(InputError, match="wba_depth_start"):
         PipelineConfig(wba_depth_start="zeros")
+
+
+def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair):
+    """OpenCV's RANSAC keeps a minimal-sample pose (0.3 to 0.9 deg off here, depending on the
+    sample); the MSAC polish takes every seed's start to within 0.02 deg."""
+    for seed in (0, 1, 2):
+        poses = {}
+        for iterations in (0, 30):
+            config = PipelineConfig(refinement_iterations=0, ransac_polish_iterations=iterations, seed=seed)
+            result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
+                                                                                      pair.K, pair.K)
+            poses[iterations] = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
+        assert poses[0].rotation > 0.2
+        assert poses[30].rotation < 0.02 and poses[30].translation < 0.1
+    with pytest.raises(InputError, match="ransac_polish_iterations"):
+        PipelineConfig(ransac_polish_iterations=-1)

@@ -18,7 +18,7 @@ from dtvsfm_jax.essential_matrix import (
 )
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac, sample_minimal_sets
-from dtvsfm_jax.relative_pose_refinement import refine_pose_sampson, retract
+from dtvsfm_jax.relative_pose_refinement import polish_relative_pose, refine_pose_sampson, retract
 
 #: A budget that keeps the tests quick and still finds 50%-outlier models.
 CONFIG = RansacConfig(num_hypotheses=1024)
@@ -210,3 +210,21 @@ def test_pose_refinement_converges_from_a_perturbed_pose(x64):
     assert float(cost_start) > 1.0
     assert float(cost) < 1e-12
     assert float(jnp.max(sampson_error_px(essential_from_pose(R1, t1), x_r, x_s, K_r, K_s))) < 1e-12
+
+
+def test_host_polish_reaches_the_pose_through_padding_and_outliers():
+    """``polish_relative_pose`` pads the host correspondences to a size bucket with weight 0;
+    the padding must not pull the pose, and outliers beyond the threshold must not either."""
+    scene = make_correspondences(5, CorrespondenceSceneConfig(num_points=300, outlier_ratio=0.2, noise_px=0.0))
+    R, t = jnp.asarray(scene.T_0to1[:3, :3]), jnp.asarray(scene.T_0to1[:3, 3])
+    R0, t0 = retract(R, t, jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
+    T0 = np.eye(4)
+    T0[:3, :3], T0[:3, 3] = R0, t0
+    unchanged, _ = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 0)
+    np.testing.assert_array_equal(unchanged, T0)
+    T1, inliers = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 30)
+    error = pose_error(T1, scene.T_0to1, sign_ambiguous=False)
+    assert float(error.rotation) < 1e-3 and float(error.translation) < 1e-2
+    assert inliers.shape == (300,)
+    np.testing.assert_array_equal(inliers[scene.is_inlier], True)
+    assert inliers[~scene.is_inlier].mean() < 0.1

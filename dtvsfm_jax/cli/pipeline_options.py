@@ -23,6 +23,9 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ransac-method", default=defaults.ransac_method, choices=list(ESTIMATOR_METHODS),
                        help="estimator of the opencv RANSAC backend; poselib needs the optional package "
                             "(default: %(default)s)")
+    group.add_argument("--ransac-polish-iterations", type=int, default=defaults.ransac_polish_iterations,
+                       help="Levenberg-Marquardt iterations polishing the opencv backend's pose on the MSAC cost; "
+                            "0 keeps the estimator's pose, as in the paper (default: %(default)s)")
     group.add_argument("--gamma", type=float, default=defaults.gamma, help="confidence threshold (default: %(default)s)")
     group.add_argument("--wba-iterations", type=int, default=defaults.wba_iterations,
                        help="iterations of each bundle adjustment (default: %(default)s)")
@@ -41,7 +44,8 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> PipelineConfig:
     """The :class:`PipelineConfig` the parsed options describe."""
     return PipelineConfig(flow_backend=args.flow_backend, depth_source=args.depth_source,
-                          ransac_backend=args.ransac_backend, ransac_method=args.ransac_method, gamma=args.gamma,
+                          ransac_backend=args.ransac_backend, ransac_method=args.ransac_method,
+                          ransac_polish_iterations=args.ransac_polish_iterations, gamma=args.gamma,
                           wba_iterations=args.wba_iterations, wba_depth_start=args.wba_depth_start,
                           refinement_iterations=args.refinement_iterations, rbf_sigma=args.rbf_sigma,
                           use_backward_flow=not args.forward_only, seed=args.ransac_seed)

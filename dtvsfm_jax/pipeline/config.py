@@ -38,6 +38,13 @@ class PipelineConfig:
         its USAC_MAGSAC fallback; "usac_magsac", ...) or "poselib" (poselib's LO-RANSAC,
         the optional extra ``pip install -e ".[poselib]"``).
       ransac_hypotheses: hypotheses of the JAX RANSAC (static: it fixes shapes).
+      ransac_polish_iterations: Levenberg-Marquardt iterations that polish the "opencv"
+        backend's pose on the MSAC cost of its correspondences
+        (:func:`dtvsfm_jax.relative_pose_refinement.polish_relative_pose`) before the mask
+        and the WBA use it; 0 keeps the estimator's pose (the paper's). Project default:
+        OpenCV's RANSAC stops after a few hypotheses at high inlier ratios and keeps the
+        best minimal-sample pose, so which pose a pair gets turns on the sample drawn.
+        The JAX backend always polishes.
       depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight observed
         it) or "network" (the pose-conditioned depth network of :mod:`dtvsfm_jax.depth`,
         fed the final pose; dense). The refinement rounds use the WBA depth either way.
@@ -69,6 +76,7 @@ class PipelineConfig:
     ransac_backend: str = "opencv"
     ransac_method: str = "ransac"
     ransac_hypotheses: int = 1024
+    ransac_polish_iterations: int = 30
     depth_source: str = "wba"
     gamma: float = 0.1
     mask_mode: str = "confidence_and_ransac"
@@ -97,6 +105,7 @@ class PipelineConfig:
             (self.ransac_backend == "opencv" or self.ransac_method == "ransac",
              "ransac_method chooses the estimator of the opencv backend; the jax backend has its own"),
             (self.ransac_hypotheses >= 1, "ransac_hypotheses must be at least 1"),
+            (self.ransac_polish_iterations >= 0, "ransac_polish_iterations must be non-negative"),
             (self.depth_source in ("wba", "network"), "depth_source must be 'wba' or 'network'"),
             (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),
             (self.mask_mode in MASK_MODES, f"mask_mode must be one of {MASK_MODES}"),

@@ -40,7 +40,7 @@ class TwoViewResult:
       confidence_r, confidence_s: ``(H, W)`` flow confidences in ``[0, 1]``.
       mask_r, mask_s: ``(H, W)`` the paper's mask (confident RANSAC inliers), float 0/1.
       flow_r2s, flow_s2r: ``(H, W, 2)`` the predicted flows.
-      T_ransac: the RANSAC initial pose.
+      T_ransac: the RANSAC initial pose (after its polish, with ``ransac_polish_iterations``).
       history: one :class:`IterationRecord` per bundle adjustment.
       timings_ms: wall time per stage in milliseconds.
       flags: what happened on the way: ``ransac_method``, ``ransac_fallback`` (the USAC

@@ -3,9 +3,10 @@
 Data flow of one pair (the paper's Fig. 2)::
 
     images -> flow both ways + confidence                         (flow backend)
-           -> grid sample of confident correspondences -> RANSAC  (initial pose)
+           -> grid sample of confident correspondences -> RANSAC  (initial pose,
+              polished on the MSAC cost of the sample)
            -> mask m = [c >= gamma and epipolar inlier]           (both directions)
-           -> WBA with weights w = m * c, depth initialised to ones
+           -> WBA with weights w = m * c, depths triangulated and at ones (lower cost wins)
            -> [induced flow -> RBF re-weighting + flow mixing -> WBA] x N
            -> pose (||t|| = 1) and the WBA depth of both views
 
@@ -33,6 +34,7 @@ from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_
 from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.bundle_refinement import bundle_adjust_and_refine
 from dtvsfm_jax.pipeline.result import IterationRecord, TwoViewResult
+from dtvsfm_jax.relative_pose_refinement import polish_relative_pose
 from dtvsfm_jax.wba import WBAConfig
 from solvers import status as solver_status
 from solvers.lie import se3_inverse
@@ -154,6 +156,11 @@ class TwoViewSfM:
                 return self._failure(flow, timer, flags, f"too few confident correspondences "
                                      f"({len(points_r)} < {config.min_correspondences})")
             initial = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=self.ransac_config)
+            if initial.success and config.ransac_polish_iterations > 0:
+                T_polished, inliers = polish_relative_pose(initial.T_0to1, points_r, points_s, K_r, K_s,
+                                                           config.ransac_threshold_px, config.ransac_polish_iterations)
+                initial = dataclasses.replace(initial, T_0to1=T_polished, inlier_mask=inliers,
+                                              num_inliers=int(inliers.sum()))
             flags.update(ransac_method=initial.method, ransac_fallback=bool(initial.fallback_used),
                          ransac_message=initial.message, num_inliers=int(initial.num_inliers))
             if not initial.success:
