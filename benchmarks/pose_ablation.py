@@ -162,18 +162,18 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     _, backward, mode, best_name = best
     refined_config = dataclasses.replace(base, use_backward_flow=backward, mask_mode=mode,
                                          refinement_iterations=REFINEMENT_ROUNDS)
+    unrefined = dataclasses.replace(refined_config, refinement_iterations=0)
     refined = run_rows(refined_config)
     for k in range(REFINEMENT_ROUNDS + 1):
         add_row(f"{best_name}, {k} refinement iterations", refined, lambda p, k=k: p[1][k])
     # The same solver budget without refinement: is a gain the refinement's, or more iterations'?
     budget = (REFINEMENT_ROUNDS + 1) * base.wba_iterations
-    longer = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_iterations=budget))
+    longer = run_rows(dataclasses.replace(unrefined, wba_iterations=budget))
     add_row(f"{best_name}, 0 refinement iterations, {budget} WBA iterations", longer, lambda p: p[1][0])
     # One start of the depths instead of the default's two (the paper's ones, and the triangulation).
     for start in ("ones", "triangulated"):
-        single = run_rows(dataclasses.replace(refined_config, refinement_iterations=0, wba_depth_start=start))
+        single = run_rows(dataclasses.replace(unrefined, wba_depth_start=start))
         add_row(f"{best_name}, 0 refinement iterations, depths started {start}", single, lambda p: p[1][0])
-    unrefined = dataclasses.replace(refined_config, refinement_iterations=0)
     seed_rows, change = [], {"rotation": [], "translation": []}
     for seed in RANSAC_SEEDS:
         per_pair = refined if seed == base.seed else run_rows(dataclasses.replace(refined_config, seed=seed))
