@@ -9,11 +9,12 @@ import pytest
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowPrediction
+from dtvsfm_jax.geometry import induced_flow
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.correspondences import (confident_inlier_mask, epipolar_inliers,
                                                  sample_grid_correspondences)
-from dtvsfm_jax.pipeline.refinement import mix_flow, rbf_reweight
+from dtvsfm_jax.pipeline.refinement import induced_targets, mix_flow, rbf_reweight, refine_sites
 from solvers.lie import se3_inverse
 
 
@@ -201,3 +202,28 @@ def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair):
         assert poses[30].rotation < 0.02 and poses[30].translation < 0.1
     with pytest.raises(InputError, match="ransac_polish_iterations"):
         PipelineConfig(ransac_polish_iterations=-1)
+
+
+def test_refine_sites_on_the_pixel_grid_is_the_induced_flow_formula(pair):
+    """On the grid, site refinement is the dense formula; an off-grid (sparse) outlier site loses its weight."""
+    rng = np.random.default_rng(0)
+    T, K = jnp.asarray(pair.T_0to1, jnp.float32), jnp.asarray(pair.K, jnp.float32)
+    height, width = pair.valid_r.shape
+    flow = pair.flow_r2s + rng.normal(0.0, 1.0, pair.flow_r2s.shape).astype(np.float32)
+    weight = rng.uniform(0.2, 1.0, pair.valid_r.shape).astype(np.float32)
+    grid = np.stack(np.meshgrid(np.arange(width), np.arange(height)), axis=-1).reshape(-1, 2).astype(np.float32)
+    mixed, reweighted = refine_sites(T, K, K, jnp.asarray(grid), jnp.asarray(grid + flow.reshape(-1, 2)),
+                                     jnp.asarray(weight.reshape(-1)), jnp.asarray(pair.depth_r.reshape(-1)),
+                                     (height, width), 1.5, 0.5)
+    flow_induced, valid = induced_flow(T, K, K, jnp.asarray(pair.depth_r))
+    np.testing.assert_allclose(np.asarray(mixed).reshape(height, width, 2) - grid.reshape(height, width, 2),
+                               mix_flow(jnp.asarray(flow), flow_induced, 0.5), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(reweighted).reshape(height, width),
+                               rbf_reweight(jnp.asarray(weight), jnp.asarray(flow), flow_induced, valid, 1.5), atol=1e-5)
+    # Two off-grid sites at the same point's depth: the exact match keeps its weight, a 6 px outlier loses it.
+    pixel = np.array([[40.3, 30.6]], np.float32)
+    exact, _ = induced_targets(T, K, K, jnp.asarray(pixel), jnp.asarray([pair.depth_r[31, 40]]), (height, width))
+    targets = jnp.concatenate([exact, exact + jnp.asarray([[6.0, 0.0]])])
+    _, site_weights = refine_sites(T, K, K, jnp.asarray(np.repeat(pixel, 2, 0)), targets, jnp.ones(2),
+                                   jnp.full(2, pair.depth_r[31, 40]), (height, width), 1.5, 0.5)
+    np.testing.assert_allclose(site_weights, [1.0, np.exp(-36.0 / (2 * 1.5**2))], rtol=1e-4)

@@ -7,6 +7,7 @@ import sys
 
 from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
 from dtvsfm_jax.pipeline.config import ESTIMATOR_METHODS, PipelineConfig
+from dtvsfm_jax.pipeline.refinement_depth import REFINEMENT_DEPTHS
 
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +35,9 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
                             "at the RANSAC pose, or ones as in the paper (default: %(default)s)")
     group.add_argument("--refinement-iterations", type=int, default=defaults.refinement_iterations,
                        help="induced-flow refinement rounds (default: %(default)s)")
+    group.add_argument("--refinement-depth", default=defaults.refinement_depth, choices=list(REFINEMENT_DEPTHS),
+                       help="depth of the refinement's induced flow: the previous WBA's, or the depth network's at "
+                            "the previous pose, as in the paper (default: %(default)s)")
     group.add_argument("--rbf-sigma", type=float, default=defaults.rbf_sigma,
                        help="RBF width in pixels (default: %(default)s)")
     group.add_argument("--forward-only", action="store_true", help="use only the reference-to-source flow")
@@ -47,7 +51,8 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
                           ransac_backend=args.ransac_backend, ransac_method=args.ransac_method,
                           ransac_polish_iterations=args.ransac_polish_iterations, gamma=args.gamma,
                           wba_iterations=args.wba_iterations, wba_depth_start=args.wba_depth_start,
-                          refinement_iterations=args.refinement_iterations, rbf_sigma=args.rbf_sigma,
+                          refinement_iterations=args.refinement_iterations,
+                          refinement_depth=args.refinement_depth, rbf_sigma=args.rbf_sigma,
                           use_backward_flow=not args.forward_only, seed=args.ransac_seed)
 
 

@@ -9,12 +9,16 @@ fit the pose to wrong depths and can drag even a nearly exact pose away; from a
 triangulation at a poor pose the solve stays near that pose; the cost tells which start
 went wrong); rounds ``1..N`` first refine both directions through the induced flow of
 the previous round's ``(T, Z_r, Z_s)`` (:mod:`.refinement`) and then run the bundle
-adjustment again, warm-started from the previous solution. Rounds ``1..N`` are a
+adjustment again, warm-started from the previous solution. ``Z`` is the previous
+round's WBA depth, or, given the depth network's inputs, the network's depth at the
+previous round's pose (:mod:`.refinement_depth`); the warm start uses the WBA depth
+either way. Rounds ``1..N`` are a
 ``lax.scan``, so the compiled program does not grow with ``N``.
 
 Sites are the ``H * W`` pixels of each image, followed by optional extra sites (sparse
-matches) with their own weights; the extra sites keep their targets and weights in every
-round (they carry no dense flow to refine).
+matches) with their own weights; every round re-weights and mixes the extra sites' targets
+as it does the pixels' (:func:`.refinement.refine_sites`), so that the rounds do not
+shift the balance between the dense and the sparse evidence.
 
 A pixel's depth is observed only where its weight is positive in at least one round;
 elsewhere the bundle adjustment never moves it from its initial value, and the output
@@ -29,8 +33,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.geometry import pixel_grid, triangulate_depth
-from dtvsfm_jax.pipeline.refinement import refine_direction
+from dtvsfm_jax.depth.network import DepthNetConfig
+from dtvsfm_jax.geometry import bilinear_sample, pixel_grid, triangulate_depth
+from dtvsfm_jax.pipeline.refinement import refine_sites
+from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
 from dtvsfm_jax.wba import WBAConfig, solve_wba
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
@@ -75,10 +81,13 @@ def _start_depths(depth_start, T_unit, K_r, K_s, sites_r, sites_s):
 
 
 @partial(solver_jit,
-         static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config", "depth_start"))
+         static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config", "depth_start",
+                          "depth_network_config"))
 def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, extra_r, extra_s,
                              refinement_iterations: int, rbf_sigma: float, flow_mix: float,
-                             wba_config: WBAConfig, depth_start: str = "both") -> RefinedGeometry:
+                             wba_config: WBAConfig, depth_start: str = "both",
+                             depth_network: DepthNetworkInputs | None = None,
+                             depth_network_config: DepthNetConfig | None = None) -> RefinedGeometry:
     """WBA, then ``refinement_iterations`` rounds of induced-flow refinement and WBA.
 
     Args:
@@ -88,9 +97,14 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
       extra_r, extra_s: ``(pixels (M, 2), targets (M, 2), weights (M,))`` extra sites of
         each direction (``M`` may be 0).
       depth_start: "both", "triangulated" or "ones" (module docstring).
+      depth_network, depth_network_config: the depth network's parameters and images,
+        and its (static) configuration: the refinement rounds then take their induced
+        flow from the network's depth instead of the WBA's; both or neither.
     """
     if depth_start not in DEPTH_STARTS:
         raise ValueError(f"depth_start must be one of {DEPTH_STARTS}, got {depth_start!r}")
+    if (depth_network is None) != (depth_network_config is None):
+        raise ValueError("depth_network and depth_network_config go together: pass both or neither")
     height, width = weight_r.shape
     n_dense = height * width
     dtype = flow_r2s.dtype
@@ -115,15 +129,30 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
         first, record0 = jax.tree_util.tree_map(lambda a, b: jnp.where(use_second, b, a), (first, record0),
                                                 (rounds[1][0], rounds[1][1]))
 
+    def referee_depths(T, site_depth_r, site_depth_s):
+        """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
+        if depth_network is None:
+            return site_depth_r, site_depth_s
+        def observed_wba_depth(site_depth, weight):  # the network's optional WBA input; 0 = unknown
+            return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0)
+
+        depth_r, depth_s = network_depths(depth_network_config, depth_network, T, K_r, K_s,
+                                          observed_wba_depth(site_depth_r, weight_r),
+                                          observed_wba_depth(site_depth_s, weight_s))
+
+        def at_sites(depth, sites):
+            extra_depth, inside = bilinear_sample(depth, sites[0][n_dense:])
+            return jnp.concatenate([depth.reshape(-1), jnp.where(inside, extra_depth, 0.0)])
+
+        return at_sites(depth_r, sites_r), at_sites(depth_s, sites_s)
+
     def one_round(carry, _):
         T, site_depth_r, site_depth_s = carry
-        depth_r = site_depth_r[:n_dense].reshape(height, width)
-        depth_s = site_depth_s[:n_dense].reshape(height, width)
-        mixed_r, reweighted_r = refine_direction(T, K_r, K_s, depth_r, flow_r2s, weight_r, rbf_sigma, flow_mix)
-        mixed_s, reweighted_s = refine_direction(se3_inverse(T), K_s, K_r, depth_s, flow_s2r, weight_s, rbf_sigma,
-                                                 flow_mix)
-        solution, record, observed = solve_round(T, _sites(mixed_r, reweighted_r, *extra_r),
-                                                 _sites(mixed_s, reweighted_s, *extra_s), site_depth_r, site_depth_s)
+        referee_r, referee_s = referee_depths(T, site_depth_r, site_depth_s)
+        refined_r = (sites_r[0], *refine_sites(T, K_r, K_s, *sites_r, referee_r, (height, width), rbf_sigma, flow_mix))
+        refined_s = (sites_s[0], *refine_sites(se3_inverse(T), K_s, K_r, *sites_s, referee_s, (height, width),
+                                               rbf_sigma, flow_mix))
+        solution, record, observed = solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s)
         return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
 
     (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(

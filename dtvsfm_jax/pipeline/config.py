@@ -19,6 +19,7 @@ from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.essential_opencv import OPENCV_METHODS
 from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
 from dtvsfm_jax.pipeline.correspondences import MASK_MODES
+from dtvsfm_jax.pipeline.refinement_depth import REFINEMENT_DEPTHS
 
 #: Estimators of the host ("opencv") RANSAC backend.
 ESTIMATOR_METHODS = (*OPENCV_METHODS, "poselib")
@@ -47,7 +48,7 @@ class PipelineConfig:
         The JAX backend always polishes.
       depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight observed
         it) or "network" (the pose-conditioned depth network of :mod:`dtvsfm_jax.depth`,
-        fed the final pose; dense). The refinement rounds use the WBA depth either way.
+        fed the final pose; dense). ``refinement_depth`` chooses the refinement's depth.
       gamma: confidence threshold of the mask ``m = [c >= gamma and RANSAC inlier]``.
       mask_mode: "confidence_and_ransac" (the paper's mask), or one condition alone,
         "confidence" or "ransac" (the ablation's variants).
@@ -66,6 +67,11 @@ class PipelineConfig:
         "triangulated" (every site triangulated at the RANSAC pose) or "ones" (the
         paper's start); see :mod:`dtvsfm_jax.pipeline.bundle_refinement`.
       refinement_iterations: rounds of induced-flow refinement after the first WBA.
+      refinement_depth: the depth each refinement round computes the induced flow from:
+        "wba" (project default: the previous round's WBA depth) or "network" (the
+        paper's: the shipped depth network at the previous round's pose); see
+        :mod:`dtvsfm_jax.pipeline.refinement_depth`. "network" needs the "opencv"
+        RANSAC backend.
       rbf_sigma: width (px) of the RBF re-weighting ``exp(-|y - y_ind|^2 / (2 sigma^2))``
         (project default).
       flow_mix: weight of the induced flow when mixing it into the flow (0.5: half and half).
@@ -91,6 +97,7 @@ class PipelineConfig:
     wba_iterations: int = 10
     wba_depth_start: str = "both"
     refinement_iterations: int = 4
+    refinement_depth: str = "wba"
     rbf_sigma: float = 2.0
     flow_mix: float = 0.5
     seed: int = 0
@@ -118,6 +125,10 @@ class PipelineConfig:
             (self.wba_iterations >= 1, "wba_iterations must be at least 1"),
             (self.wba_depth_start in DEPTH_STARTS, f"wba_depth_start must be one of {DEPTH_STARTS}"),
             (self.refinement_iterations >= 0, "refinement_iterations must be non-negative"),
+            (self.refinement_depth in REFINEMENT_DEPTHS,
+             f"refinement_depth must be one of {REFINEMENT_DEPTHS}, got {self.refinement_depth!r}"),
+            (self.refinement_depth == "wba" or self.ransac_backend == "opencv",
+             'refinement_depth "network" needs ransac_backend "opencv"'),
             (self.rbf_sigma > 0, "rbf_sigma must be positive"),
             (0.0 <= self.flow_mix <= 1.0, "flow_mix must lie in [0, 1]"),
         ]

@@ -8,7 +8,8 @@ uses, for every pixel,
     w'(p) = w(p) * exp(-|Y(p) - Y_ind(p)|^2 / (2 sigma^2)) * [Y_ind(p) valid]
     Y'(p) = (1 - alpha) Y(p) + alpha Y_ind(p)              (alpha = 1/2 in the paper)
 
-where ``Y`` and ``w = m * c`` are the *predicted* flow and the initial weight: every
+where ``Y`` and ``w = m * c`` are the *predicted* flow and the initial weight (of a
+dense pixel or of an extra site such as a sparse match, :func:`refine_sites`): every
 round re-weights the original evidence against the latest geometry (an iteratively
 re-weighted least squares with a Gaussian kernel) instead of compounding the kernels of
 earlier rounds. Pure JAX; jit, vmap and grad safe.
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from dtvsfm_jax.geometry import induced_flow
+from dtvsfm_jax.geometry import MIN_DEPTH, backproject, in_image, project, transform_points
 
 
 def rbf_reweight(weight: jnp.ndarray, flow: jnp.ndarray, flow_induced: jnp.ndarray, valid_induced: jnp.ndarray,
@@ -34,12 +35,28 @@ def mix_flow(flow: jnp.ndarray, flow_induced: jnp.ndarray, alpha: float) -> jnp.
     return (1.0 - alpha) * flow + alpha * flow_induced
 
 
-def refine_direction(T: jnp.ndarray, K_from: jnp.ndarray, K_to: jnp.ndarray, depth_from: jnp.ndarray,
-                     flow: jnp.ndarray, weight: jnp.ndarray, sigma: float, alpha: float):
-    """One direction of a refinement round: returns ``(mixed flow, re-weighted weight)``.
+def induced_targets(T: jnp.ndarray, K_from: jnp.ndarray, K_to: jnp.ndarray, pixels: jnp.ndarray,
+                    depth: jnp.ndarray, to_size: tuple[int, int]):
+    """Where ``pixels`` ``(N, 2)`` at ``depth`` ``(N,)`` land in the ``to`` image: ``(targets (N, 2), valid (N,))``.
 
-    ``T`` maps the ``from`` camera to the ``to`` camera and ``depth_from`` is the
-    ``from`` view's depth in the same scale as ``T``'s translation.
+    Eq. 2 for arbitrary sites: ``pi(K_to (R D K_from^{-1} [p; 1] + t))``; ``valid`` is
+    False for a non-positive depth, a point behind the ``to`` camera or a target outside
+    the ``to`` image of size ``(H, W)``. On the pixel grid ``targets - pixels`` is
+    :func:`dtvsfm_jax.geometry.induced_flow`.
     """
-    flow_induced, valid = induced_flow(T, K_from, K_to, depth_from)
-    return mix_flow(flow, flow_induced, alpha), rbf_reweight(weight, flow, flow_induced, valid, sigma)
+    targets, in_front = project(K_to, transform_points(T, backproject(K_from, pixels, depth)))
+    return targets, in_front & (depth > MIN_DEPTH) & in_image(targets, *to_size)
+
+
+def refine_sites(T: jnp.ndarray, K_from: jnp.ndarray, K_to: jnp.ndarray, pixels: jnp.ndarray, targets: jnp.ndarray,
+                 weights: jnp.ndarray, depth: jnp.ndarray, to_size: tuple[int, int], sigma: float, alpha: float):
+    """One direction of a refinement round on WBA sites: ``(mixed targets, re-weighted weights)``.
+
+    Each site ``(pixel, predicted target, initial weight)`` is compared with the target
+    its ``depth`` induces; the predicted flow ``Y = target - pixel`` and the induced flow
+    differ by the same vector as the targets, so the module docstring's formulas apply to
+    the targets unchanged. ``T`` maps the ``from`` camera to the ``to`` camera and
+    ``depth`` is in the scale of ``T``'s translation.
+    """
+    induced, valid = induced_targets(T, K_from, K_to, pixels, depth, to_size)
+    return mix_flow(targets, induced, alpha), rbf_reweight(weights, targets, induced, valid, sigma)

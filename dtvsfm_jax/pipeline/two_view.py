@@ -7,7 +7,7 @@ Data flow of one pair (the paper's Fig. 2)::
               polished on the MSAC cost of the sample)
            -> mask m = [c >= gamma and epipolar inlier]           (both directions)
            -> WBA with weights w = m * c, depths triangulated and at ones (lower cost wins)
-           -> [induced flow -> RBF re-weighting + flow mixing -> WBA] x N
+           -> [induced flow (WBA or network depth) -> RBF re-weighting + flow mixing -> WBA] x N
            -> pose (||t|| = 1) and the WBA depth of both views
 
 Every stage is a function of its own module; :class:`TwoViewSfM` only composes them and
@@ -33,6 +33,7 @@ from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow
 from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers, sample_grid_correspondences
 from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.bundle_refinement import bundle_adjust_and_refine
+from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.pipeline.result import IterationRecord, TwoViewResult
 from dtvsfm_jax.relative_pose_refinement import polish_relative_pose
 from dtvsfm_jax.wba import WBAConfig
@@ -117,7 +118,7 @@ class TwoViewSfM:
         if config.ransac_backend == "jax":
             result = self._run_jax_post_flow(flow, K_r, K_s, timer)
         else:
-            result = self._run_host_post_flow(flow, K_r, K_s, timer)
+            result = self._run_host_post_flow(flow, image_r, image_s, K_r, K_s, timer)
         if config.depth_source == "network" and not result.failed:
             with timer.stage("depth_network"):
                 model = self._depth_model()
@@ -134,7 +135,7 @@ class TwoViewSfM:
             self._depth_model_cache = load_depth_model()
         return self._depth_model_cache
 
-    def _run_host_post_flow(self, flow, K_r, K_s, timer) -> TwoViewResult:
+    def _run_host_post_flow(self, flow, image_r, image_s, K_r, K_s, timer) -> TwoViewResult:
         """RANSAC with OpenCV on the host, then the jit-compiled WBA and refinement."""
         config = self.config
         height, width = flow.shape
@@ -188,12 +189,18 @@ class TwoViewSfM:
 
         with timer.stage("wba_and_refinement"):
             as_sites = lambda e: padded_extra_sites(*e)  # noqa: E731
+            network, network_config = None, None
+            if config.refinement_depth == "network" and config.refinement_iterations > 0:
+                model = self._depth_model()
+                network = DepthNetworkInputs(model.params, jnp.asarray(image_r, jnp.float32),
+                                             jnp.asarray(image_s, jnp.float32))
+                network_config = model.config
             geometry = bundle_adjust_and_refine(
                 T0, jnp.asarray(flow.flow_r2s), jnp.asarray(flow.flow_s2r), jnp.asarray(weight_r),
                 jnp.asarray(weight_s), Kr, Ks, as_sites(extra_r), as_sites(extra_s),
                 refinement_iterations=config.refinement_iterations, rbf_sigma=config.rbf_sigma,
                 flow_mix=config.flow_mix, wba_config=self.wba_config,
-                depth_start=config.wba_depth_start)
+                depth_start=config.wba_depth_start, depth_network=network, depth_network_config=network_config)
             geometry = jax.device_get(geometry)
         history = tuple(
             IterationRecord(k, np.asarray(geometry.history.T[k], np.float64), float(geometry.history.cost[k]),

@@ -1,0 +1,64 @@
+"""The depth from which a refinement round computes its induced flow.
+
+A refinement round (:mod:`.refinement`) compares the predicted flow ``Y`` with the flow
+``Y_ind = induced_flow(T, D)`` of the previous round's pose ``T`` and a depth ``D`` of
+each view. That depth comes from one of two sources (``PipelineConfig.refinement_depth``):
+
+- ``"wba"``: the previous round's WBA depth. Every WBA pixel has a depth of its own, so
+  ``Y_ind`` reproduces the flow's component along the epipolar line exactly, and
+  ``|Y - Y_ind|`` is the pixel's distance from its epipolar line under ``T``.
+- ``"network"`` (the paper's Sec. III-C): the pose-conditioned depth network of
+  :mod:`dtvsfm_jax.depth`, fed both images and ``T``. Its depth owes nothing to the
+  pixel's own flow, so ``|Y - Y_ind|`` also measures the flow's error along the
+  epipolar line.
+
+Scale: ``T``'s translation is normalised to ``||t|| = 1`` and the network returns depth
+in that unit, the unit of the WBA depth; the source view's depth comes from the swapped
+call (images and intrinsics swapped, ``T^{-1}``), as
+:func:`dtvsfm_jax.depth.predict.predict_source_depth` computes it. A network trained
+with ``use_wba_depth`` is fed the WBA depth of the pixels with a positive initial weight
+(0, "unknown", elsewhere). Pure JAX; jit, vmap and grad safe.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork
+from solvers.lie import se3_inverse
+
+#: Sources of the refinement rounds' depth.
+REFINEMENT_DEPTHS = ("wba", "network")
+
+
+class DepthNetworkInputs(NamedTuple):
+    """What the depth network needs besides the pose: its parameters and the two images ``(H, W, 3)``."""
+
+    params: Any
+    image_r: jnp.ndarray
+    image_s: jnp.ndarray
+
+
+def network_depths(network_config: DepthNetConfig, inputs: DepthNetworkInputs, T: jnp.ndarray, K_r: jnp.ndarray,
+                   K_s: jnp.ndarray, wba_depth_r: jnp.ndarray | None = None,
+                   wba_depth_s: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The network's depth ``(H, W)`` of the reference and the source view at pose ``T``.
+
+    ``T`` maps the reference camera to the source camera; any non-zero ``||t||`` (it is
+    normalised, and the depths are in units of ``||t|| = 1``). ``wba_depth_*`` (in the
+    same unit, 0 = unknown) are used only by a network with ``use_wba_depth``.
+    """
+    network = DepthNetwork(network_config)
+    norm = jnp.linalg.norm(T[:3, 3])
+    T_unit = T.at[:3, 3].divide(jnp.maximum(norm, jnp.finfo(T.dtype).tiny))
+    use_wba = network_config.use_wba_depth
+
+    def depth(image_a, image_b, K_a, K_b, T_ab, wba):
+        return network.apply(inputs.params, image_a[None], image_b[None], K_a[None], K_b[None], T_ab[None],
+                             wba[None] if use_wba else None)[0]
+
+    depth_r = depth(inputs.image_r, inputs.image_s, K_r, K_s, T_unit, wba_depth_r)
+    depth_s = depth(inputs.image_s, inputs.image_r, K_s, K_r, se3_inverse(T_unit), wba_depth_s)
+    return depth_r, depth_s
