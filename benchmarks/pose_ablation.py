@@ -16,6 +16,10 @@ post-flow stages are run in every configuration of the table:
   refinement rows over it is the refinement's, not that of a longer solve; and the best
   row with one start of the depths (the paper's ones, or the triangulation) instead of the
   default's two;
+* refinement iterations 0 to 4 for the best row in two variants: with the depth network's
+  depth as the rounds' induced-flow depth (``refinement_depth="network"``, the paper's),
+  and from the paper's start (OpenCV's RANSAC pose unpolished, depths at ones): how much
+  the refinement gains depends on how far its start is from where the rounds converge;
 * the best row, without and with refinement, under the RANSAC seeds ``RANSAC_SEEDS``
   (``ransac_seed_spread``: mean, min and max over them of the AUCs and mean errors, and
   each seed's change of the mean errors through refinement): the RANSAC sample is
@@ -166,6 +170,11 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     refined = run_rows(refined_config)
     for k in range(REFINEMENT_ROUNDS + 1):
         add_row(f"{best_name}, {k} refinement iterations", refined, lambda p, k=k: p[1][k])
+    for variant, overrides in (("network depth", {"refinement_depth": "network"}),
+                               ("the paper's start", {"ransac_polish_iterations": 0, "wba_depth_start": "ones"})):
+        per_pair = run_rows(dataclasses.replace(refined_config, **overrides))
+        for k in range(REFINEMENT_ROUNDS + 1):
+            add_row(f"{best_name}, {variant}, {k} refinement iterations", per_pair, lambda p, k=k: p[1][k])
     # The same solver budget without refinement: is a gain the refinement's, or more iterations'?
     budget = (REFINEMENT_ROUNDS + 1) * base.wba_iterations
     longer = run_rows(dataclasses.replace(unrefined, wba_iterations=budget))

@@ -1,5 +1,6 @@
 """The ``dtvsfm run`` and ``dtvsfm demo`` commands, in-process, on small synthetic images."""
 
+import argparse
 import json
 
 import cv2
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from dtvsfm_jax.cli.main import main
+from dtvsfm_jax.cli.pipeline_options import add_pipeline_arguments, config_from_args
 from dtvsfm_jax.data.images import write_image
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.result_writer import read_ply_vertices
@@ -110,3 +112,17 @@ def test_demo_reports_errors_against_ground_truth(tmp_path, capsys):
     # The embedded default pair (seed 7, 192x144): the issue's demo targets.
     assert evaluation["rotation_error_deg"] < 0.5 and evaluation["translation_error_deg"] < 2.0
     assert "rotation error" in capsys.readouterr().out
+
+
+def test_pipeline_options_reach_the_config():
+    """Every pipeline option lands in its PipelineConfig field; an unknown refinement depth is refused."""
+    parser = argparse.ArgumentParser()
+    add_pipeline_arguments(parser)
+    config = config_from_args(parser.parse_args(
+        ["--refinement-depth", "network", "--rbf-sigma", "0.5", "--ransac-polish-iterations", "0",
+         "--wba-depth-start", "ones", "--refinement-iterations", "2", "--forward-only", "--ransac-seed", "4"]))
+    assert (config.refinement_depth, config.rbf_sigma, config.ransac_polish_iterations, config.wba_depth_start,
+            config.refinement_iterations, config.use_backward_flow, config.seed) == ("network", 0.5, 0, "ones", 2,
+                                                                                  False, 4)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--refinement-depth", "stereo"])
