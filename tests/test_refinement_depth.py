@@ -72,3 +72,23 @@ def test_pipeline_refinement_with_the_network_depth_downweights_confident_outlie
             pair.image_r, pair.image_s, pair.K, pair.K)
         errors[rounds] = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
     assert errors[3].pose < 0.3 * errors[0].pose and errors[3].pose < 1.5, errors
+
+
+def test_network_depths_gradient_matches_finite_differences(tiny_model, x64):
+    """d/ds of a loss on both views' depths, with the network's weights scaled by s, against central differences."""
+    pair = render_pair(5, SceneConfig(width=37, height=29))
+    params64 = jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), tiny_model.params)
+    images = jnp.asarray(pair.image_r, jnp.float64), jnp.asarray(pair.image_s, jnp.float64)
+    K, T = jnp.asarray(pair.K, jnp.float64), jnp.asarray(pair.T_0to1, jnp.float64)
+    wba_r, wba_s = jnp.asarray(pair.depth_r, jnp.float64), jnp.asarray(pair.depth_s, jnp.float64)
+
+    def loss(scale):
+        inputs = DepthNetworkInputs(jax.tree.map(lambda p: scale * p, params64), *images)
+        depth_r, depth_s = network_depths(TINY_NETWORK, inputs, T, K, K, wba_r, wba_s)
+        return jnp.mean(jnp.log(depth_r)) + jnp.mean(jnp.log(depth_s)) ** 2
+
+    step = 1e-5
+    numeric = (loss(1.0 + step) - loss(1.0 - step)) / (2 * step)
+    analytic = jax.grad(loss)(1.0)
+    assert abs(float(analytic)) > 1e-3
+    np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-5)
