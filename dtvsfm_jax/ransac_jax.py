@@ -13,6 +13,12 @@ Algorithm (the geometry is in :mod:`dtvsfm_jax.essential_matrix`):
    Fisher-Yates shuffle of the valid indices, so the cost does not grow with ``N``);
    each gives ``E`` by the normalised 8-point algorithm projected onto the essential
    manifold.
+   Besides, ``num_plane_hypotheses`` plane-and-parallax hypotheses
+   (:mod:`dtvsfm_jax.plane_parallax`): a homography from 4 distinct valid
+   correspondences, refined on its inliers, and the epipole from the parallax of the
+   points off its plane. On a scene dominated by one plane (a floor or a wall filling an
+   indoor view) every 8-point minimal set drawn from the plane is degenerate and explains
+   the plane with a wrong pose; these hypotheses do not (0 turns them off).
 2. **Scoring.** The squared Sampson distance ``d_i^2`` in pixels (exact for each camera's
    ``K``) and the MSAC cost ``sum_i w_i min(d_i^2, tau^2)`` with the threshold ``tau``
    in pixels; the hypothesis of least cost wins. Its inliers are ``d_i < tau``.
@@ -62,6 +68,13 @@ from dtvsfm_jax.essential_matrix import (
     select_pose_by_cheirality,
     weighted_eight_point,
 )
+from dtvsfm_jax.plane_parallax import (
+    HOMOGRAPHY_SET_SIZE,
+    epipole_from_parallax,
+    essential_from_plane,
+    four_point_homography,
+    refine_homography,
+)
 from dtvsfm_jax.relative_pose_refinement import refine_pose_sampson
 
 #: Size of a minimal set of the 8-point solver.
@@ -72,9 +85,11 @@ MINIMAL_SET_SIZE = 8
 class RansacConfig:
     """Configuration of :func:`estimate_essential_ransac`.
 
-    ``num_hypotheses``, ``refinement_iterations`` (8-point reweighting steps per refined
-    hypothesis), ``num_refined_hypotheses``, ``pose_iterations`` (Levenberg-Marquardt
-    steps on the final pose), ``min_points`` and ``hypotheses_per_batch`` are static
+    ``num_hypotheses`` (8-point minimal sets), ``num_plane_hypotheses``
+    (plane-and-parallax hypotheses), ``refinement_iterations`` (8-point reweighting steps
+    per refined hypothesis), ``num_refined_hypotheses``, ``pose_iterations``
+    (Levenberg-Marquardt steps on the final pose), ``min_points`` and
+    ``hypotheses_per_batch`` are static
     (they fix shapes and loop lengths);
     ``threshold_px`` and ``confidence`` are array leaves (they can change without
     recompiling). ``hypotheses_per_batch`` bounds the memory of scoring to
@@ -89,13 +104,14 @@ class RansacConfig:
     pose_iterations: int = 10
     min_points: int = MINIMAL_SET_SIZE
     hypotheses_per_batch: int = 256
+    num_plane_hypotheses: int = 256
 
 
 jax.tree_util.register_dataclass(
     RansacConfig,
     data_fields=["threshold_px", "confidence"],
     meta_fields=["num_hypotheses", "refinement_iterations", "num_refined_hypotheses", "pose_iterations",
-                 "min_points", "hypotheses_per_batch"],
+                 "min_points", "hypotheses_per_batch", "num_plane_hypotheses"],
 )
 
 
@@ -223,6 +239,24 @@ def estimate_essential_ransac(points_r, points_s, K_r, K_s, key, weights=None, c
 
     batch_size = min(config.hypotheses_per_batch, config.num_hypotheses)
     hypotheses, costs = jax.lax.map(hypothesis, minimal_sets, batch_size=batch_size)
+    if config.num_plane_hypotheses > 0:
+        plane_key = jax.random.fold_in(key, 1)
+        plane_sets = sample_minimal_sets(plane_key, valid, config.num_plane_hypotheses, HOMOGRAPHY_SET_SIZE)
+        threshold_normalised = config.threshold_px / (0.5 * (K_s[0, 0] + K_s[1, 1]))
+
+        def plane_hypothesis(arguments):
+            indices, subkey = arguments
+            H = refine_homography(four_point_homography(x_r[indices], x_s[indices]), x_r, x_s, weights,
+                                  2.0 * threshold_normalised)
+            E = essential_from_plane(H, epipole_from_parallax(H, x_r, x_s, weights, 3.0 * threshold_normalised,
+                                                              subkey))
+            return E, cost_of(E)
+
+        plane_keys = jax.random.split(jax.random.fold_in(key, 2), config.num_plane_hypotheses)
+        plane_hypotheses, plane_costs = jax.lax.map(
+            plane_hypothesis, (plane_sets, plane_keys), batch_size=min(batch_size, config.num_plane_hypotheses))
+        hypotheses = jnp.concatenate([hypotheses, plane_hypotheses])
+        costs = jnp.concatenate([costs, plane_costs])
 
     # 3. Local refinement of the best few: Sampson-reweighted 8-point on the inliers,
     #    each step kept only when it lowers the cost; the best refined model wins.
@@ -241,7 +275,7 @@ def estimate_essential_ransac(points_r, points_s, K_r, K_s, key, weights=None, c
         return jnp.where(better, E_new, E), jnp.where(better, cost_new, cost)
 
     num_refined = min(config.num_refined_hypotheses, config.num_hypotheses)
-    _, top = jax.lax.top_k(-costs, num_refined)
+    _, top = jax.lax.top_k(-costs, min(num_refined, costs.shape[0]))
     refined, refined_costs = jax.vmap(
         lambda E, cost: jax.lax.fori_loop(0, config.refinement_iterations, refine, (E, cost))
     )(hypotheses[top], costs[top])
