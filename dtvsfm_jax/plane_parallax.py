@@ -113,7 +113,9 @@ def epipole_from_parallax(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray, we
     base = jnp.where(usable, weights, 0.0)
     rho = lambda e: 1.0 / (1.0 + ((unit_lines @ e) / EPIPOLE_CAUCHY_SCALE) ** 2)  # noqa: E731
 
-    pairs = jax.random.categorical(key, jnp.where(usable, 0.0, -jnp.inf), shape=(num_candidates, 2))
+    usable_first = jnp.argsort(~usable, stable=True)  # uniform draws among the usable lines
+    num_usable = jnp.maximum(jnp.sum(usable), 1)
+    pairs = usable_first[jnp.floor(jax.random.uniform(key, (num_candidates, 2)) * num_usable).astype(jnp.int32)]
     candidates = jnp.cross(unit_lines[pairs[:, 0]], unit_lines[pairs[:, 1]])
     candidate_norm = jnp.linalg.norm(candidates, axis=-1, keepdims=True)
     candidates = jnp.where(candidate_norm > floor, candidates / jnp.maximum(candidate_norm, floor), 0.0)

@@ -13,10 +13,11 @@ Algorithm (the geometry is in :mod:`dtvsfm_jax.essential_matrix`):
    Fisher-Yates shuffle of the valid indices, so the cost does not grow with ``N``);
    each gives ``E`` by the normalised 8-point algorithm projected onto the essential
    manifold.
-   Besides, ``num_plane_hypotheses`` plane-and-parallax hypotheses
-   (:mod:`dtvsfm_jax.plane_parallax`): a homography from 4 distinct valid
-   correspondences, refined on its inliers, and the epipole from the parallax of the
-   points off its plane. On a scene dominated by one plane (a floor or a wall filling an
+   Besides, plane-and-parallax hypotheses (:mod:`dtvsfm_jax.plane_parallax`):
+   ``num_plane_hypotheses`` homographies from 4 distinct valid correspondences are scored
+   by the MSAC cost of their transfer error, and each of the ``PLANE_MODELS`` cheapest is
+   refined on its inliers and completed by the epipole from the parallax of the points
+   off its plane. On a scene dominated by one plane (a floor or a wall filling an
    indoor view) every 8-point minimal set drawn from the plane is degenerate and explains
    the plane with a wrong pose; these hypotheses do not (0 turns them off).
 2. **Scoring.** The squared Sampson distance ``d_i^2`` in pixels (exact for each camera's
@@ -74,11 +75,15 @@ from dtvsfm_jax.plane_parallax import (
     essential_from_plane,
     four_point_homography,
     refine_homography,
+    transfer_error,
 )
 from dtvsfm_jax.relative_pose_refinement import refine_pose_sampson
 
 #: Size of a minimal set of the 8-point solver.
 MINIMAL_SET_SIZE = 8
+#: Homographies (the cheapest of the ``num_plane_hypotheses``) turned into
+#: plane-and-parallax essential matrices.
+PLANE_MODELS = 8
 
 
 @dataclass(frozen=True)
@@ -104,7 +109,7 @@ class RansacConfig:
     pose_iterations: int = 10
     min_points: int = MINIMAL_SET_SIZE
     hypotheses_per_batch: int = 256
-    num_plane_hypotheses: int = 256
+    num_plane_hypotheses: int = 128
 
 
 jax.tree_util.register_dataclass(
@@ -240,21 +245,31 @@ def estimate_essential_ransac(points_r, points_s, K_r, K_s, key, weights=None, c
     batch_size = min(config.hypotheses_per_batch, config.num_hypotheses)
     hypotheses, costs = jax.lax.map(hypothesis, minimal_sets, batch_size=batch_size)
     if config.num_plane_hypotheses > 0:
-        plane_key = jax.random.fold_in(key, 1)
-        plane_sets = sample_minimal_sets(plane_key, valid, config.num_plane_hypotheses, HOMOGRAPHY_SET_SIZE)
-        threshold_normalised = config.threshold_px / (0.5 * (K_s[0, 0] + K_s[1, 1]))
+        # Plane-and-parallax: score the 4-point homographies by the MSAC cost of their
+        # transfer error (one pass each), then build an essential matrix from the best few.
+        plane_sets = sample_minimal_sets(jax.random.fold_in(key, 1), valid, config.num_plane_hypotheses,
+                                         HOMOGRAPHY_SET_SIZE)
+        focal = 0.5 * (K_s[0, 0] + K_s[1, 1])
 
-        def plane_hypothesis(arguments):
-            indices, subkey = arguments
-            H = refine_homography(four_point_homography(x_r[indices], x_s[indices]), x_r, x_s, weights,
-                                  2.0 * threshold_normalised)
+        def homography(indices):
+            H = four_point_homography(x_r[indices], x_s[indices])
+            cost = _msac_cost((focal * transfer_error(H, x_r, x_s)) ** 2, weights, threshold_sq)
+            return H, jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+
+        homographies, homography_costs = jax.lax.map(
+            homography, plane_sets, batch_size=min(batch_size, config.num_plane_hypotheses))
+        num_planes = min(PLANE_MODELS, config.num_plane_hypotheses)
+        _, best_planes = jax.lax.top_k(-homography_costs, num_planes)
+        threshold_normalised = config.threshold_px / focal
+
+        def plane_hypothesis(H, subkey):
+            H = refine_homography(H, x_r, x_s, weights, 2.0 * threshold_normalised)
             E = essential_from_plane(H, epipole_from_parallax(H, x_r, x_s, weights, 3.0 * threshold_normalised,
                                                               subkey))
             return E, cost_of(E)
 
-        plane_keys = jax.random.split(jax.random.fold_in(key, 2), config.num_plane_hypotheses)
-        plane_hypotheses, plane_costs = jax.lax.map(
-            plane_hypothesis, (plane_sets, plane_keys), batch_size=min(batch_size, config.num_plane_hypotheses))
+        plane_hypotheses, plane_costs = jax.vmap(plane_hypothesis)(
+            homographies[best_planes], jax.random.split(jax.random.fold_in(key, 2), num_planes))
         hypotheses = jnp.concatenate([hypotheses, plane_hypotheses])
         costs = jnp.concatenate([costs, plane_costs])
 

@@ -80,10 +80,10 @@ def test_ransac_with_plane_hypotheses_recovers_a_pose_the_eight_point_solver_mis
     arguments = (jnp.asarray(pixels_r, jnp.float32), jnp.asarray(pixels_s, jnp.float32),
                  jnp.asarray(K, jnp.float32), jnp.asarray(K, jnp.float32), jax.random.key(1))
     errors = {}
-    for planes in (0, 256):
+    for planes in (0, 128):
         result = estimate_essential_ransac(*arguments, config=RansacConfig(num_hypotheses=1024,
                                                                            num_plane_hypotheses=planes))
         assert bool(result.success)
         errors[planes] = pose_error(np.asarray(result.T_0to1, np.float64), T)
     assert errors[0].translation > 20.0, errors
-    assert errors[256].rotation < 0.2 and errors[256].translation < 0.2, errors
+    assert errors[128].rotation < 0.2 and errors[128].translation < 0.2, errors
