@@ -25,8 +25,8 @@ post-flow stages are run in every configuration of the table:
   each seed's change of the mean errors through refinement): the RANSAC sample is
   random, and on the 15 ScanNet pairs the seed alone moves AUC@5 by several points, so a
   difference between rows smaller than this spread is not evidence;
-* the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.ransac_jax`, the batched path's)
-  instead of OpenCV's, and with poselib's LO-RANSAC where poselib is installed;
+* the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.ransac_jax`, the batched path's,
+  with 128 plane-and-parallax hypotheses) instead of OpenCV's, and with poselib's LO-RANSAC where poselib is installed;
 * on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
   confidence multiplied by ``exp(-|Y - Y_true|^2 / (2 sigma^2))`` (``rbf_sigma``, and 0
   where the true flow leaves the other view), the weights a perfect induced flow would give
@@ -204,7 +204,8 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
           + " ".join(f"{c:+.1f}%" for c in change["rotation"]) + ", translation "
           + " ".join(f"{c:+.1f}%" for c in change["translation"]), flush=True)
     add_row(f"{best_name}, 0 refinement iterations, JAX RANSAC backend",
-            run_rows(dataclasses.replace(unrefined, ransac_backend="jax")), lambda p: p[1][0])
+            run_rows(dataclasses.replace(unrefined, ransac_backend="jax", ransac_plane_hypotheses=128)),
+            lambda p: p[1][0])
     if importlib.util.find_spec("poselib") is not None:
         add_row(f"{best_name}, 0 refinement iterations, poselib estimator",
                 run_rows(dataclasses.replace(unrefined, ransac_method="poselib")), lambda p: p[1][0])

@@ -19,7 +19,9 @@ Algorithm (the geometry is in :mod:`dtvsfm_jax.essential_matrix`):
    refined on its inliers and completed by the epipole from the parallax of the points
    off its plane. On a scene dominated by one plane (a floor or a wall filling an
    indoor view) every 8-point minimal set drawn from the plane is degenerate and explains
-   the plane with a wrong pose; these hypotheses do not (0 turns them off).
+   the plane with a wrong pose; these hypotheses are not. Off by default (0): on the
+   ScanNet sample they change no pose, and under vmap they cost more than the rest of
+   the RANSAC; 128 is a good value for scenes dominated by a plane.
 2. **Scoring.** The squared Sampson distance ``d_i^2`` in pixels (exact for each camera's
    ``K``) and the MSAC cost ``sum_i w_i min(d_i^2, tau^2)`` with the threshold ``tau``
    in pixels; the hypothesis of least cost wins. Its inliers are ``d_i < tau``.
@@ -109,7 +111,7 @@ class RansacConfig:
     pose_iterations: int = 10
     min_points: int = MINIMAL_SET_SIZE
     hypotheses_per_batch: int = 256
-    num_plane_hypotheses: int = 128
+    num_plane_hypotheses: int = 0
 
 
 jax.tree_util.register_dataclass(

@@ -3,9 +3,13 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
+from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels
 from dtvsfm_jax.metrics.pose import pose_error
+from dtvsfm_jax.pipeline import PipelineConfig
+from dtvsfm_jax.pipeline.post_flow import ransac_config
 from dtvsfm_jax.plane_parallax import (epipole_from_parallax, essential_from_plane, four_point_homography,
                                        refine_homography)
 from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac
@@ -87,3 +91,10 @@ def test_ransac_with_plane_hypotheses_recovers_a_pose_the_eight_point_solver_mis
         errors[planes] = pose_error(np.asarray(result.T_0to1, np.float64), T)
     assert errors[0].translation > 20.0, errors
     assert errors[128].rotation < 0.2 and errors[128].translation < 0.2, errors
+
+
+def test_pipeline_config_sets_the_plane_hypotheses_of_the_jax_ransac():
+    assert ransac_config(PipelineConfig()).num_plane_hypotheses == 0
+    assert ransac_config(PipelineConfig(ransac_plane_hypotheses=128)).num_plane_hypotheses == 128
+    with pytest.raises(InputError, match="ransac_plane_hypotheses"):
+        PipelineConfig(ransac_plane_hypotheses=-1)

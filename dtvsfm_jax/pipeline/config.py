@@ -39,6 +39,9 @@ class PipelineConfig:
         its USAC_MAGSAC fallback; "usac_magsac", ...) or "poselib" (poselib's LO-RANSAC,
         the optional extra ``pip install -e ".[poselib]"``).
       ransac_hypotheses: hypotheses of the JAX RANSAC (static: it fixes shapes).
+      ransac_plane_hypotheses: homographies of the JAX RANSAC's plane-and-parallax
+        hypotheses (:mod:`dtvsfm_jax.plane_parallax`; 0, the default, turns them off;
+        128 for scenes dominated by one plane, where the 8-point solver is degenerate).
       ransac_polish_iterations: Levenberg-Marquardt iterations that polish the "opencv"
         backend's pose on the MSAC cost of its correspondences
         (:func:`dtvsfm_jax.relative_pose_refinement.polish_relative_pose`) before the mask
@@ -84,6 +87,7 @@ class PipelineConfig:
     ransac_backend: str = "opencv"
     ransac_method: str = "ransac"
     ransac_hypotheses: int = 1024
+    ransac_plane_hypotheses: int = 0
     ransac_polish_iterations: int = 30
     depth_source: str = "wba"
     gamma: float = 0.1
@@ -114,6 +118,7 @@ class PipelineConfig:
             (self.ransac_backend == "opencv" or self.ransac_method == "ransac",
              "ransac_method chooses the estimator of the opencv backend; the jax backend has its own"),
             (self.ransac_hypotheses >= 1, "ransac_hypotheses must be at least 1"),
+            (self.ransac_plane_hypotheses >= 0, "ransac_plane_hypotheses must be non-negative"),
             (self.ransac_polish_iterations >= 0, "ransac_polish_iterations must be non-negative"),
             (self.depth_source in ("wba", "network"), "depth_source must be 'wba' or 'network'"),
             (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),

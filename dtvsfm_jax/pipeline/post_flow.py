@@ -56,7 +56,7 @@ class PoseEstimate(NamedTuple):
 def ransac_config(config: PipelineConfig) -> RansacConfig:
     """The JAX RANSAC settings a pipeline configuration implies."""
     return RansacConfig(num_hypotheses=config.ransac_hypotheses, threshold_px=config.ransac_threshold_px,
-                        confidence=config.ransac_confidence)
+                        confidence=config.ransac_confidence, num_plane_hypotheses=config.ransac_plane_hypotheses)
 
 
 @partial(solver_jit, static_argnames="config")
