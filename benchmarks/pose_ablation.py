@@ -26,7 +26,8 @@ post-flow stages are run in every configuration of the table:
   random, and on the 15 ScanNet pairs the seed alone moves AUC@5 by several points, so a
   difference between rows smaller than this spread is not evidence;
 * the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.ransac_jax`, the batched path's,
-  with 128 plane-and-parallax hypotheses) instead of OpenCV's, and with poselib's LO-RANSAC where poselib is installed;
+  with 128 plane-and-parallax hypotheses) instead of OpenCV's, and with poselib's
+  LO-RANSAC where poselib is installed;
 * on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
   confidence multiplied by ``exp(-|Y - Y_true|^2 / (2 sigma^2))`` (``rbf_sigma``, and 0
   where the true flow leaves the other view), the weights a perfect induced flow would give
@@ -199,7 +200,8 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
               for key in ("auc@5", "auc@10", "auc@20", "mean_rotation_error_deg", "mean_translation_error_deg")}
     spread["refinement_change_pct"] = change
     print("  RANSAC seed spread of the best row: " + ", ".join(
-        f"{key} {v['mean']:.3f} ({v['min']:.3f} to {v['max']:.3f})" for key, v in spread.items() if "mean" in v), flush=True)
+        f"{key} {v['mean']:.3f} ({v['min']:.3f} to {v['max']:.3f})" for key, v in spread.items() if "mean" in v),
+          flush=True)
     print(f"  change of the mean errors after {REFINEMENT_ROUNDS} refinement iterations, per seed: rotation "
           + " ".join(f"{c:+.1f}%" for c in change["rotation"]) + ", translation "
           + " ".join(f"{c:+.1f}%" for c in change["translation"]), flush=True)

@@ -75,6 +75,21 @@ def in_image(pixels: jnp.ndarray, height: int, width: int) -> jnp.ndarray:
     return (x >= -0.5) & (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
 
 
+def induced_targets(T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray, pixels: jnp.ndarray, depth: jnp.ndarray,
+                    source_size: tuple[int, int], min_depth: float = MIN_DEPTH):
+    """Where reference ``pixels`` ``(..., 2)`` at ``depth`` ``(...)`` land in the source image (Eq. 2).
+
+    ``pi(K_s (R z K_r^{-1} [p; 1] + t))`` for ``T = [R | t]`` (reference to source).
+
+    Returns:
+      ``(targets (..., 2), valid (...))`` where ``valid`` is False for a depth at or below
+      ``min_depth``, a point behind the source camera, or a target outside the source
+      image of size ``source_size = (H_s, W_s)``.
+    """
+    targets, in_front = project(K_s, transform_points(T, backproject(K_r, pixels, depth)), min_depth)
+    return targets, in_front & (depth > min_depth) & in_image(targets, *source_size)
+
+
 def induced_flow(T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray, depth_r: jnp.ndarray,
                  source_size: tuple[int, int] | None = None, min_depth: float = MIN_DEPTH):
     """Flow induced by pose ``T`` (reference to source) and reference depth (Eq. 2).
@@ -87,17 +102,14 @@ def induced_flow(T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray, depth_r: jn
         to the reference size.
 
     Returns:
-      ``(flow (H, W, 2), valid (H, W))`` where ``valid`` is False for pixels with
-      non-positive depth, whose point lies behind the source camera, or which land
-      outside the source image.
+      ``(flow (H, W, 2), valid (H, W))``: :func:`induced_targets` of the pixel grid,
+      minus the grid.
     """
     height, width = depth_r.shape
-    h_s, w_s = source_size if source_size is not None else (height, width)
     grid = pixel_grid(height, width, depth_r.dtype)
-    points_s = transform_points(T, backproject(K_r, grid, depth_r))
-    pixels_s, in_front = project(K_s, points_s, min_depth)
-    valid = in_front & (depth_r > min_depth) & in_image(pixels_s, h_s, w_s)
-    return pixels_s - grid, valid
+    targets, valid = induced_targets(T, K_r, K_s, grid, depth_r,
+                                     source_size if source_size is not None else (height, width), min_depth)
+    return targets - grid, valid
 
 
 def triangulate_depth(T: jnp.ndarray, K_a: jnp.ndarray, K_b: jnp.ndarray, pixels_a: jnp.ndarray,

@@ -62,13 +62,18 @@ def four_point_homography(x_r: jnp.ndarray, x_s: jnp.ndarray) -> jnp.ndarray:
     return Q[:, -1].reshape(3, 3)
 
 
-def transfer_error(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray) -> jnp.ndarray:
-    """``|x_s - pi(H x_r)|`` ``(N,)`` in normalised units (times the focal length: pixels)."""
+def _transferred(H: jnp.ndarray, x_r: jnp.ndarray) -> jnp.ndarray:
+    """``H x_r`` scaled to a last coordinate of 1 ``(N, 3)``, as ``x_s`` is (a vanishing one is floored)."""
     mapped = x_r @ H.T
     third = mapped[:, 2:3]
     floor = jnp.sqrt(jnp.finfo(mapped.dtype).tiny)
-    safe = jnp.where(jnp.abs(third) > floor, third, floor)
-    return jnp.linalg.norm(x_s[:, :2] / x_s[:, 2:3] - mapped[:, :2] / safe, axis=-1)
+    return mapped / jnp.where(jnp.abs(third) > floor, third, floor)
+
+
+def transfer_error(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray) -> jnp.ndarray:
+    """``|x_s - pi(H x_r)|`` ``(N,)`` of normalised correspondences (last coordinate 1), in
+    normalised units (times the focal length: pixels)."""
+    return jnp.linalg.norm(x_s[:, :2] - _transferred(H, x_r)[:, :2], axis=-1)
 
 
 def refine_homography(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray, weights: jnp.ndarray,
@@ -78,10 +83,10 @@ def refine_homography(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray, weight
     ``h`` is the smallest eigenvector of ``A^T W A`` over the inliers of the current
     ``H``; a step whose inliers are fewer than four keeps the previous ``H``.
     """
+    rows = _dlt_rows(x_r, x_s)
     for _ in range(iterations):
         inliers = (transfer_error(H, x_r, x_s) < threshold) & (weights > 0)
         row_weights = jnp.tile(jnp.where(inliers, weights, 0.0), 2)
-        rows = _dlt_rows(x_r, x_s)
         refined = jnp.linalg.eigh((rows * row_weights[:, None]).T @ rows)[1][:, 0].reshape(3, 3)
         H = jnp.where(jnp.sum(inliers) >= HOMOGRAPHY_SET_SIZE, refined, H)
     return H
@@ -94,19 +99,17 @@ def epipole_from_parallax(H: jnp.ndarray, x_r: jnp.ndarray, x_s: jnp.ndarray, we
 
     ``x_r, x_s`` ``(N, 3)`` normalised correspondences, ``weights`` ``(N,)`` (0 = ignore).
     The lines are those of ``x_s`` and ``H x_r`` scaled to a last coordinate of 1, so
-    ``|l_i|`` is about the transfer error. Only lines with ``|l_i| > min_parallax`` count (the plane's own points, whose lines
-    are noise, do not), each normalised to unit length ``n_i``, so that a wrong
-    correspondence far off the plane weighs no more than a right one. ``num_candidates``
+    ``|l_i|`` is about the transfer error. Only lines with ``|l_i| > min_parallax`` count
+    (the plane's own points, whose lines are noise, do not), each normalised to unit
+    length ``n_i``, so that a wrong correspondence far off the plane weighs no more than a
+    right one. ``num_candidates``
     intersections ``n_i × n_j`` of two random usable lines (drawn with ``key``) are scored
     by the soft count ``sum_i w_i rho(n_i · e)``, ``rho(r) = 1 / (1 + (r / c)^2)``; the
     best is re-weighted ``iterations`` times: ``e`` = the smallest eigenvector of
     ``sum_i w_i rho(n_i · e) n_i n_i^T``.
     """
-    mapped = x_r @ H.T
-    floor = jnp.sqrt(jnp.finfo(mapped.dtype).tiny)
-    third = mapped[:, 2:3]
-    mapped = mapped / jnp.where(jnp.abs(third) > floor, third, floor)  # (x, y, 1), as x_s
-    lines = jnp.cross(x_s, mapped)
+    lines = jnp.cross(x_s, _transferred(H, x_r))
+    floor = jnp.sqrt(jnp.finfo(lines.dtype).tiny)
     length = jnp.linalg.norm(lines, axis=-1)
     usable = (length > min_parallax) & (weights > 0)
     unit_lines = jnp.where(usable[:, None], lines / jnp.where(usable, length, 1.0)[:, None], 0.0)

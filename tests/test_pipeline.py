@@ -9,12 +9,12 @@ import pytest
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowPrediction
-from dtvsfm_jax.geometry import induced_flow
+from dtvsfm_jax.geometry import induced_flow, induced_targets
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.correspondences import (confident_inlier_mask, epipolar_inliers,
                                                  sample_grid_correspondences)
-from dtvsfm_jax.pipeline.refinement import induced_targets, mix_flow, rbf_reweight, refine_sites
+from dtvsfm_jax.pipeline.refinement import mix_flow, rbf_reweight, refine_sites
 from solvers.lie import se3_inverse
 
 
@@ -219,7 +219,8 @@ def test_refine_sites_on_the_pixel_grid_is_the_induced_flow_formula(pair):
     np.testing.assert_allclose(np.asarray(mixed).reshape(height, width, 2) - grid.reshape(height, width, 2),
                                mix_flow(jnp.asarray(flow), flow_induced, 0.5), atol=1e-4)
     np.testing.assert_allclose(np.asarray(reweighted).reshape(height, width),
-                               rbf_reweight(jnp.asarray(weight), jnp.asarray(flow), flow_induced, valid, 1.5), atol=1e-5)
+                               rbf_reweight(jnp.asarray(weight), jnp.asarray(flow), flow_induced, valid, 1.5),
+                               atol=1e-5)
     # Two off-grid sites at the same point's depth: the exact match keeps its weight, a 6 px outlier loses it.
     pixel = np.array([[40.3, 30.6]], np.float32)
     exact, _ = induced_targets(T, K, K, jnp.asarray(pixel), jnp.asarray([pair.depth_r[31, 40]]), (height, width))

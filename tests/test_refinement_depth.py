@@ -54,7 +54,7 @@ def test_network_refinement_depth_needs_the_opencv_backend():
 
 
 def test_pipeline_refinement_with_the_network_depth_downweights_confident_outliers():
-    """The shipped network as the refinement's depth: with 30% confident outliers, 3 rounds cut the pose error by 70%."""
+    """The shipped network as the refinement's depth: 30% confident outliers, 3 rounds cut the pose error by 70%."""
     if not DEFAULT_CHECKPOINT.is_file():
         pytest.skip(f"shipped depth checkpoint {DEFAULT_CHECKPOINT} is absent; train it with `dtvsfm train depth`")
     pair = render_pair(3, SceneConfig(width=96, height=72))

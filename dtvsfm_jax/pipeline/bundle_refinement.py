@@ -133,6 +133,7 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
         """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
         if depth_network is None:
             return site_depth_r, site_depth_s
+
         def observed_wba_depth(site_depth, weight):  # the network's optional WBA input; 0 = unknown
             return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0)
 

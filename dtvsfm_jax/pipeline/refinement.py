@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from dtvsfm_jax.geometry import MIN_DEPTH, backproject, in_image, project, transform_points
+from dtvsfm_jax.geometry import induced_targets
 
 
 def rbf_reweight(weight: jnp.ndarray, flow: jnp.ndarray, flow_induced: jnp.ndarray, valid_induced: jnp.ndarray,
@@ -33,19 +33,6 @@ def rbf_reweight(weight: jnp.ndarray, flow: jnp.ndarray, flow_induced: jnp.ndarr
 def mix_flow(flow: jnp.ndarray, flow_induced: jnp.ndarray, alpha: float) -> jnp.ndarray:
     """``(1 - alpha) Y + alpha Y_ind``."""
     return (1.0 - alpha) * flow + alpha * flow_induced
-
-
-def induced_targets(T: jnp.ndarray, K_from: jnp.ndarray, K_to: jnp.ndarray, pixels: jnp.ndarray,
-                    depth: jnp.ndarray, to_size: tuple[int, int]):
-    """Where ``pixels`` ``(N, 2)`` at ``depth`` ``(N,)`` land in the ``to`` image: ``(targets (N, 2), valid (N,))``.
-
-    Eq. 2 for arbitrary sites: ``pi(K_to (R D K_from^{-1} [p; 1] + t))``; ``valid`` is
-    False for a non-positive depth, a point behind the ``to`` camera or a target outside
-    the ``to`` image of size ``(H, W)``. On the pixel grid ``targets - pixels`` is
-    :func:`dtvsfm_jax.geometry.induced_flow`.
-    """
-    targets, in_front = project(K_to, transform_points(T, backproject(K_from, pixels, depth)))
-    return targets, in_front & (depth > MIN_DEPTH) & in_image(targets, *to_size)
 
 
 def refine_sites(T: jnp.ndarray, K_from: jnp.ndarray, K_to: jnp.ndarray, pixels: jnp.ndarray, targets: jnp.ndarray,
