@@ -121,7 +121,7 @@ def _stage_profile(data: dict, batch: int, repeats: int, config) -> dict:
     from dtvsfm_jax.pipeline.bundle_refinement import bundle_adjust_and_refine
     from dtvsfm_jax.pipeline.correspondences import sample_grid_top_k
     from dtvsfm_jax.pipeline.post_flow import ransac_config
-    from dtvsfm_jax.ransac_jax import estimate_essential_ransac
+    from dtvsfm_jax.pose.ransac import estimate_essential_ransac
     from dtvsfm_jax.wba import WBAConfig
     from solvers.compilation import jit as solver_jit
 

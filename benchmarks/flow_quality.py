@@ -47,7 +47,7 @@ import numpy as np
 from dtvsfm_jax.data.images import read_image
 from dtvsfm_jax.data.pairs_file import read_pairs, resize_with_intrinsics
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
-from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels, sampson_error_px
+from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px
 from dtvsfm_jax.flow import make_flow_backend
 from dtvsfm_jax.geometry import pixel_grid
 

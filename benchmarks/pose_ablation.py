@@ -25,7 +25,7 @@ post-flow stages are run in every configuration of the table:
   each seed's change of the mean errors through refinement): the RANSAC sample is
   random, and on the 15 ScanNet pairs the seed alone moves AUC@5 by several points, so a
   difference between rows smaller than this spread is not evidence;
-* the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.ransac_jax`, the batched path's,
+* the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.pose.ransac`, the batched path's,
   with 128 plane-and-parallax hypotheses) instead of OpenCV's, and with poselib's
   LO-RANSAC where poselib is installed;
 * on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
@@ -55,7 +55,7 @@ import numpy as np
 
 from dtvsfm_jax.data.pairs_file import read_pairs
 from dtvsfm_jax.data.synthetic import SceneConfig, SyntheticPair, render_pair
-from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig
 from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.evaluation.sift_baseline import SiftBaselineConfig, SiftEssentialBaseline
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend

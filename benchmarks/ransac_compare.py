@@ -4,10 +4,10 @@
 
 Estimators, all run in this process on the same correspondences:
 
-* ``jax_ransac``: :func:`dtvsfm_jax.ransac_jax.estimate_essential_ransac` (jitted,
+* ``jax_ransac``: :func:`dtvsfm_jax.pose.ransac.estimate_essential_ransac` (jitted,
   ``RansacConfig()`` defaults: 4096 8-point hypotheses, LO on the best 16, Levenberg-
   Marquardt on the Sampson error), key ``jax.random.key(i)`` for sample ``i``;
-* ``opencv_ransac``: :func:`dtvsfm_jax.essential_opencv.estimate_relative_pose_opencv` with
+* ``opencv_ransac``: :func:`dtvsfm_jax.pose.host_estimator.estimate_relative_pose_opencv` with
   ``method="ransac"`` (the pipeline's default; the USAC_MAGSAC fallback where it raises);
 * ``opencv_usac_magsac`` and ``opencv_usac_accurate``: the same with those methods;
 * ``poselib``: where the optional package is installed.
@@ -52,10 +52,10 @@ import numpy as np
 from dtvsfm_jax.data.images import read_image
 from dtvsfm_jax.data.pairs_file import read_pairs, resize_with_intrinsics
 from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig, make_correspondences
-from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
 from dtvsfm_jax.evaluation.sift_baseline import SIFT_FEATURES, SIFT_RATIO, ratio_test_matches
 from dtvsfm_jax.metrics.pose import DEFAULT_THRESHOLDS_DEG, pose_auc, pose_error
-from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac
+from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
 
 #: Image size of the ScanNet-1500 protocol.
 SCANNET_SIZE = (640, 480)

@@ -7,7 +7,7 @@ and the paper's tables), measured in the same run as the pipeline:
    strongest keypoints of each (``cv2.SIFT_create(4096)``, default detector settings);
 2. every reference descriptor is matched to its two nearest source descriptors
    (brute force, L2) and kept when ``d_1 < ratio * d_2`` (Lowe's ratio test, 0.8);
-3. ``T_0to1`` comes from :func:`dtvsfm_jax.essential_opencv.estimate_relative_pose_opencv`
+3. ``T_0to1`` comes from :func:`dtvsfm_jax.pose.host_estimator.estimate_relative_pose_opencv`
    on those matches (OpenCV's essential-matrix RANSAC and ``recoverPose``, the pipeline's
    own initial-pose estimator and its defaults), ``||t|| = 1``.
 
@@ -23,7 +23,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
 
 #: Keypoints kept per image and ratio-test threshold of the published baseline.
 SIFT_FEATURES = 4096

@@ -16,7 +16,7 @@ import dataclasses
 import importlib.util
 
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.essential_opencv import OPENCV_METHODS
+from dtvsfm_jax.pose.host_estimator import OPENCV_METHODS
 from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
 from dtvsfm_jax.pipeline.correspondences import MASK_MODES
 from dtvsfm_jax.pipeline.refinement_depth import REFINEMENT_DEPTHS
@@ -32,19 +32,19 @@ class PipelineConfig:
     Attributes:
       flow_backend: name for :func:`dtvsfm_jax.flow.base.make_flow_backend`.
       ransac_backend: "opencv" (``cv2.findEssentialMat`` on the host, with its USAC
-        fallback) or "jax" (:mod:`dtvsfm_jax.ransac_jax`, the same code path as the batched
+        fallback) or "jax" (:mod:`dtvsfm_jax.pose.ransac`, the same code path as the batched
         :func:`dtvsfm_jax.pipeline.batched.estimate_poses`).
       ransac_method: estimator of the "opencv" backend: a key of
-        :data:`dtvsfm_jax.essential_opencv.OPENCV_METHODS` ("ransac", the paper's, with
+        :data:`dtvsfm_jax.pose.host_estimator.OPENCV_METHODS` ("ransac", the paper's, with
         its USAC_MAGSAC fallback; "usac_magsac", ...) or "poselib" (poselib's LO-RANSAC,
         the optional extra ``pip install -e ".[poselib]"``).
       ransac_hypotheses: hypotheses of the JAX RANSAC (static: it fixes shapes).
       ransac_plane_hypotheses: homographies of the JAX RANSAC's plane-and-parallax
-        hypotheses (:mod:`dtvsfm_jax.plane_parallax`; 0, the default, turns them off;
+        hypotheses (:mod:`dtvsfm_jax.pose.plane_parallax`; 0, the default, turns them off;
         128 for scenes dominated by one plane, where the 8-point solver is degenerate).
       ransac_polish_iterations: Levenberg-Marquardt iterations that polish the "opencv"
         backend's pose on the MSAC cost of its correspondences
-        (:func:`dtvsfm_jax.relative_pose_refinement.polish_relative_pose`) before the mask
+        (:func:`dtvsfm_jax.pose.polish.polish_relative_pose`) before the mask
         and the WBA use it; 0 keeps the estimator's pose (the paper's). Project default:
         OpenCV's RANSAC stops after a few hypotheses at high inlier ratios and keeps the
         best minimal-sample pose, so which pose a pair gets turns on the sample drawn.

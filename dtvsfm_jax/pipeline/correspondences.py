@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels, sampson_error_px
+from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px
 from dtvsfm_jax.geometry import in_image, pixel_grid
 
 

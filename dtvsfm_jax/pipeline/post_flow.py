@@ -6,7 +6,7 @@ devices and differentiated:
 
 1. grid sample of confident correspondences (:func:`.correspondences.sample_grid_top_k`,
    both directions unless ``use_backward_flow`` is off);
-2. RANSAC on the essential matrix in JAX (:func:`dtvsfm_jax.ransac_jax.estimate_essential_ransac`);
+2. RANSAC on the essential matrix in JAX (:func:`dtvsfm_jax.pose.ransac.estimate_essential_ransac`);
 3. the mask ``m = [c >= gamma and epipolar inlier]`` and the weights ``w = m c``;
 4. the WBA and its refinement rounds (:func:`.bundle_refinement.bundle_adjust_and_refine`).
 
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from dtvsfm_jax.pipeline.bundle_refinement import RefinementHistory, bundle_adjust_and_refine
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers, sample_grid_top_k
-from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac
+from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
 from dtvsfm_jax.wba import WBAConfig
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse

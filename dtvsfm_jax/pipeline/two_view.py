@@ -26,7 +26,7 @@ import numpy as np
 
 from dtvsfm_jax.depth.predict import load_depth_model, predict_depth, predict_source_depth
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
 from dtvsfm_jax.flow.base import FlowBackend, check_image_pair, make_flow_backend
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow
@@ -35,7 +35,7 @@ from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.bundle_refinement import bundle_adjust_and_refine
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.pipeline.result import IterationRecord, TwoViewResult
-from dtvsfm_jax.relative_pose_refinement import polish_relative_pose
+from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.wba import WBAConfig
 from solvers import status as solver_status
 from solvers.lie import se3_inverse

@@ -1,5 +1,5 @@
-"""Tests of the JAX essential-matrix RANSAC and its geometry (essential_matrix,
-relative_pose_refinement, ransac_jax)."""
+"""Tests of the JAX essential-matrix RANSAC and its geometry (pose.essential,
+pose.polish, pose.ransac)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig, make_correspondences
-from dtvsfm_jax.essential_matrix import (
+from dtvsfm_jax.pose.essential import (
     decompose_essential,
     essential_from_pose,
     normalise_pixels,
@@ -17,8 +17,8 @@ from dtvsfm_jax.essential_matrix import (
     weighted_eight_point,
 )
 from dtvsfm_jax.metrics.pose import pose_error
-from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac, sample_minimal_sets
-from dtvsfm_jax.relative_pose_refinement import polish_relative_pose, refine_pose_sampson, retract
+from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac, sample_minimal_sets
+from dtvsfm_jax.pose.polish import polish_relative_pose, refine_pose_sampson, retract
 
 #: A budget that keeps the tests quick and still finds 50%-outlier models.
 CONFIG = RansacConfig(num_hypotheses=1024)

@@ -1,6 +1,6 @@
 """Non-linear refinement of a relative pose on the Sampson error, in pure JAX.
 
-The last stage of the JAX essential-matrix RANSAC (:mod:`dtvsfm_jax.ransac_jax`): the
+The last stage of the JAX essential-matrix RANSAC (:mod:`dtvsfm_jax.pose.ransac`): the
 linear 8-point estimate, even from all inliers, is not the minimiser of the geometric
 error once it is projected onto the essential manifold, so the pose is polished by
 Levenberg-Marquardt directly on the manifold of relative poses with unit translation.
@@ -16,7 +16,7 @@ The tangent vector is ``delta = (v, w)``, translation part first as in :mod:`sol
 with ``B(t)`` a 3x2 orthonormal basis of ``t``'s tangent plane. The residual of
 correspondence ``i`` is its signed Sampson distance in pixels,
 ``r_i = sqrt(w_i) (x_s^T E x_r) / |grad_i|`` with ``E = [t]_x R`` and ``|grad_i|^2`` the
-pixel-gradient norm of :func:`dtvsfm_jax.essential_matrix.sampson_terms`, so that
+pixel-gradient norm of :func:`dtvsfm_jax.pose.essential.sampson_terms`, so that
 ``r_i^2`` is the squared Sampson distance of :func:`sampson_error_px`.
 
 Each iteration takes the current inliers (Sampson distance below the threshold),
@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
+from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
 from solvers.lie import so3_exp
 
 #: Host correspondences are padded (with weight 0) to a multiple of this, so that

@@ -6,14 +6,14 @@ weights ``w`` (a fixed-size array of flow samples in which some entries are inva
 weight 0, or NaN/inf coordinates, which are turned into weight 0), it returns the
 relative pose ``T_0to1`` (``X_s = R X_r + t``, ``||t|| = 1``) and the inlier mask.
 
-Algorithm (the geometry is in :mod:`dtvsfm_jax.essential_matrix`):
+Algorithm (the geometry is in :mod:`dtvsfm_jax.pose.essential`):
 
 1. **Hypotheses.** ``num_hypotheses`` minimal sets of 8 distinct valid correspondences,
    drawn uniformly without replacement with :func:`jax.random` from ``key`` (a partial
    Fisher-Yates shuffle of the valid indices, so the cost does not grow with ``N``);
    each gives ``E`` by the normalised 8-point algorithm projected onto the essential
    manifold.
-   Besides, plane-and-parallax hypotheses (:mod:`dtvsfm_jax.plane_parallax`):
+   Besides, plane-and-parallax hypotheses (:mod:`dtvsfm_jax.pose.plane_parallax`):
    ``num_plane_hypotheses`` homographies from 4 distinct valid correspondences are scored
    by the MSAC cost of their transfer error, and each of the ``PLANE_MODELS`` cheapest is
    refined on its inliers and completed by the epipole from the parallax of the points
@@ -35,7 +35,7 @@ Algorithm (the geometry is in :mod:`dtvsfm_jax.essential_matrix`):
 4. **Pose.** The four ``(R, t)`` of ``E`` and the cheirality test on the inliers (the
    candidate with the most points in front of both cameras), then ``pose_iterations``
    Levenberg-Marquardt steps on the Sampson error over ``(R, t)`` with ``||t|| = 1``
-   (:mod:`dtvsfm_jax.relative_pose_refinement`); the final inliers are those of the
+   (:mod:`dtvsfm_jax.pose.polish`); the final inliers are those of the
    refined pose.
 
 The hypothesis budget is fixed (a static shape), so RANSAC's adaptive stopping is
@@ -62,7 +62,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.essential_matrix import (
+from dtvsfm_jax.pose.essential import (
     essential_from_pose,
     in_front_of_both,
     normalise_pixels,
@@ -71,7 +71,7 @@ from dtvsfm_jax.essential_matrix import (
     select_pose_by_cheirality,
     weighted_eight_point,
 )
-from dtvsfm_jax.plane_parallax import (
+from dtvsfm_jax.pose.plane_parallax import (
     HOMOGRAPHY_SET_SIZE,
     epipole_from_parallax,
     essential_from_plane,
@@ -79,7 +79,7 @@ from dtvsfm_jax.plane_parallax import (
     refine_homography,
     transfer_error,
 )
-from dtvsfm_jax.relative_pose_refinement import refine_pose_sampson
+from dtvsfm_jax.pose.polish import refine_pose_sampson
 
 #: Size of a minimal set of the 8-point solver.
 MINIMAL_SET_SIZE = 8

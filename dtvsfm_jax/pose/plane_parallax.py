@@ -6,7 +6,7 @@ plane's points satisfy ``x_s^T [e]_x H x_r = 0`` for the plane's homography ``H`
 family of solutions, and RANSAC keeps an arbitrary member that explains the plane (most
 of the correspondences) with a wrong pose. Indoor pairs, a floor or a wall filling the
 view, are often like this. The plane-and-parallax hypothesis avoids the degeneracy
-(notation of :mod:`dtvsfm_jax.essential_matrix`, normalised coordinates ``x = K^{-1} [p; 1]``):
+(notation of :mod:`dtvsfm_jax.pose.essential`, normalised coordinates ``x = K^{-1} [p; 1]``):
 
 1. ``H`` from four correspondences, the null vector of the 8x9 direct linear transform
    ``x_s × (H x_r) = 0`` (:func:`four_point_homography`), then the weighted DLT on its
@@ -31,7 +31,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.essential_matrix import project_to_essential
+from dtvsfm_jax.pose.essential import project_to_essential
 from solvers.lie import so3_hat
 
 #: Size of a minimal set of the homography.

@@ -1,4 +1,4 @@
-"""Tests of the OpenCV relative-pose estimator (essential_opencv)."""
+"""Tests of the OpenCV relative-pose estimator (pose.host_estimator)."""
 
 import cv2
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig, make_correspondences
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.essential_opencv import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
 from dtvsfm_jax.metrics.pose import pose_error
 
 

@@ -36,88 +36,28 @@ clamped at ``min_depth``. If every weight is zero the initial pose (with ``|t| =
 initial depths are returned with ``status = NO_DATA`` and ``converged = False``.
 
 Two linearisations of the same objective are available (``WBAConfig.jacobian``): the
-closed-form structure-of-arrays blocks of :mod:`dtvsfm_jax.wba_closed_form` (default,
+closed-form structure-of-arrays blocks of :mod:`dtvsfm_jax.wba.closed_form` (default,
 fast) and the generic autodiff of :mod:`solvers.structured_problem` on the per-site
 residuals below (the reference the tests compare against).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.geometry import MIN_DEPTH, backproject, pixel_grid, project, transform_points
-from dtvsfm_jax.wba_closed_form import (direction_blocks, direction_cost, direction_depth_step, direction_max_H_dd,
+from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_points
+from dtvsfm_jax.wba.closed_form import (direction_blocks, direction_cost, direction_depth_step, direction_max_H_dd,
                                         direction_reduced, translational_parallax)
+from dtvsfm_jax.wba.config import WBAConfig
 from solvers import status
-from solvers.adjoints import Implicit, Unrolled
 from solvers.arrowhead import ArrowheadSystem, global_damping, local_floor, solve_reduced
 from solvers.global_params import GlobalParams
 from solvers.least_squares import solve
-from solvers.levenberg_marquardt import LevenbergMarquardt
 from solvers.lie import se3_inverse
 from solvers.structured_problem import ProblemData, StructuredProblem, Variables
-
-
-@dataclasses.dataclass(frozen=True)
-class WBAConfig:
-    """Settings of :func:`solve_wba` (static).
-
-    Attributes:
-      iterations: Gauss-Newton / LM iterations (the bound in tolerance mode).
-      mode: "fixed" (``lax.scan``, exactly ``iterations``) or "tolerance" (``while_loop``).
-      damping: "levenberg_marquardt" (adaptive, steps accepted only if the cost drops) or
-        "gauss_newton" (fixed ``initial_damping``, every finite step taken).
-      initial_damping, damping_increase, damping_decrease: the LM schedule. A rejected
-        step doubles the damping and an accepted one halves it. The classic x10 / x0.1
-        swings made the solve alternate rejected and accepted steps from a triangulated
-        start and crawl (pose errors still falling after 40 iterations on synthetic
-        pairs); on the benchmark problems of ``benchmarks/solver_speed.py`` both
-        schedules reach the same cost in 10 iterations.
-      rtol, atol: convergence test on the cost (see :mod:`solvers.levenberg_marquardt`).
-      adjoint: "implicit" or "unrolled" (:mod:`solvers.adjoints`).
-      implicit_hessian: "exact" or "gauss_newton" Hessian in the implicit adjoint.
-      gauge: "unit_translation", the only gauge (module docstring).
-      gauge_weight: relative stiffness of the gauge prior.
-      min_depth: lower clamp of the depths and the in-front test.
-      jacobian: "closed_form" or "autodiff" (reference).
-      min_parallax_px: threshold of the ``parallax_ok`` flag (pixels).
-    """
-
-    iterations: int = 10
-    mode: str = "fixed"
-    damping: str = "levenberg_marquardt"
-    initial_damping: float = 1e-4
-    damping_increase: float = 2.0
-    damping_decrease: float = 0.5
-    rtol: float = 1e-10
-    atol: float = 0.0
-    adjoint: str = "implicit"
-    implicit_hessian: str = "exact"
-    gauge: str = "unit_translation"
-    gauge_weight: float = 1.0
-    min_depth: float = MIN_DEPTH
-    jacobian: str = "closed_form"
-    min_parallax_px: float = 0.5
-
-    def __post_init__(self):
-        choices = {"damping": ("levenberg_marquardt", "gauss_newton"), "adjoint": ("implicit", "unrolled"),
-                   "gauge": ("unit_translation",), "jacobian": ("closed_form", "autodiff")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"WBAConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-
-    def solver(self) -> LevenbergMarquardt:
-        return LevenbergMarquardt(max_iterations=self.iterations, mode=self.mode,
-                                  adaptive_damping=self.damping == "levenberg_marquardt",
-                                  initial_damping=self.initial_damping, damping_increase=self.damping_increase,
-                                  damping_decrease=self.damping_decrease, rtol=self.rtol, atol=self.atol)
-
-    def differentiation(self):
-        return Unrolled() if self.adjoint == "unrolled" else Implicit(hessian=self.implicit_hessian)
 
 
 class WBAResult(NamedTuple):
@@ -187,7 +127,7 @@ def _gauge_jacobian(x: Variables, data: ProblemData):
 
 
 def _closed_form_damped_step(x: Variables, data: ProblemData, damping, min_depth):
-    """The damped Schur-reduced step, fused (:mod:`dtvsfm_jax.wba_closed_form`)."""
+    """The damped Schur-reduced step, fused (:mod:`dtvsfm_jax.wba.closed_form`)."""
     pose = x.globals.pose
     directions = _directions(x, data)
     floor_d = local_floor(jnp.max(jnp.stack([direction_max_H_dd(pose, K_a, K_b, sites, w, d, min_depth, backward)

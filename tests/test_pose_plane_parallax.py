@@ -1,4 +1,4 @@
-"""The plane-and-parallax hypotheses (dtvsfm_jax.plane_parallax) and the JAX RANSAC on a scene dominated by a plane."""
+"""The plane-and-parallax hypotheses (dtvsfm_jax.pose.plane_parallax) and the JAX RANSAC on a scene dominated by a plane."""
 
 import jax
 import jax.numpy as jnp
@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.essential_matrix import essential_from_pose, normalise_pixels
+from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig
 from dtvsfm_jax.pipeline.post_flow import ransac_config
-from dtvsfm_jax.plane_parallax import (epipole_from_parallax, essential_from_plane, four_point_homography,
+from dtvsfm_jax.pose.plane_parallax import (epipole_from_parallax, essential_from_plane, four_point_homography,
                                        refine_homography)
-from dtvsfm_jax.ransac_jax import RansacConfig, estimate_essential_ransac
+from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
 from solvers.lie import so3_exp
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])

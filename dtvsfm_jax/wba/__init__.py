@@ -1,0 +1,13 @@
+"""The paper's weighted bundle adjustment of two views (its Eqs. 4 to 7), on :mod:`solvers`.
+
+* :mod:`.bundle_adjustment`: the residuals of both directions, the gauge prior, the
+  problem on :mod:`solvers` and :func:`solve_wba` / :func:`solve_wba_dense`;
+* :mod:`.closed_form`: the same Gauss-Newton blocks in closed form, structure of arrays
+  (the fast path; the tests compare it with the autodiff reference);
+* :mod:`.config`: :class:`WBAConfig`.
+"""
+
+from dtvsfm_jax.wba.bundle_adjustment import WBAResult, gauge_strength, solve_wba, solve_wba_dense, wba_problem
+from dtvsfm_jax.wba.config import WBAConfig
+
+__all__ = ["WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]
