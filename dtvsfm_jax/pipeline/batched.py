@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.post_flow import PoseEstimate, estimate_pose_from_flow
@@ -95,7 +96,7 @@ def estimate_poses(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s,
               jax.random.key_data(pair_keys(key, batch))]
     mesh = batch_mesh() if mesh is None else mesh
     devices = list(mesh.devices.flat)
-    padded = -(-batch // len(devices)) * len(devices)
+    padded = round_up(batch, len(devices))
     if padded != batch and jax.process_count() > 1:
         raise InputError(f"on several hosts the batch ({batch}) must be a multiple of the device count "
                          f"({len(devices)})")

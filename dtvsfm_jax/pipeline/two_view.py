@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.depth.predict import load_depth_model, predict_depth, predict_source_depth
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
@@ -79,7 +80,7 @@ def padded_extra_sites(pixels=None, targets=None, weights=None):
     (no sparse matches) gives one empty bucket.
     """
     count = 0 if pixels is None else len(pixels)
-    size = max(EXTRA_SITE_BUCKET, -(-count // EXTRA_SITE_BUCKET) * EXTRA_SITE_BUCKET)
+    size = round_up(count, EXTRA_SITE_BUCKET)
     padded_pixels, padded_targets = np.zeros((size, 2), np.float32), np.zeros((size, 2), np.float32)
     padded_weights = np.zeros((size,), np.float32)
     if count:

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
 from solvers.lie import so3_exp
 
@@ -138,7 +139,7 @@ def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: flo
     """
     points_r, points_s = np.asarray(points_r, np.float32), np.asarray(points_s, np.float32)
     count = len(points_r)
-    size = max(POLISH_BUCKET, -(-count // POLISH_BUCKET) * POLISH_BUCKET)
+    size = round_up(count, POLISH_BUCKET)
     pad = lambda points: np.concatenate([points, np.zeros((size - count, 2), np.float32)])  # noqa: E731
     weights = np.zeros(size, np.float32)
     weights[:count] = 1.0
