@@ -45,12 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dtvsfm_jax.checkpoints.store import load_metadata
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.depth.predict import DEFAULT_CHECKPOINT, load_depth_model, predict_depth
 from dtvsfm_jax.metrics.depth import demon_depth_errors, demon_motion_errors, median_scaled_depth_errors
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.two_view import TwoViewSfM
-from dtvsfm_jax.train.checkpoint import load_metadata
 
 #: First render seed of the held-out pairs (depth training uses 0.., validation 1e6..).
 HELD_OUT_SEED_START = 2_000_000

@@ -5,8 +5,7 @@ import pytest
 
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.flow import (FLOW_BACKENDS, FlowBackend, FlowPrediction, SparseCorrespondences, check_image_pair,
-                             make_flow_backend)
+from dtvsfm_jax.flow import FLOW_BACKENDS, FlowBackend, FlowPrediction, SparseCorrespondences, make_flow_backend
 
 ODD_SIZE = (63, 47)  # (W, H), neither a multiple of 8
 
@@ -53,20 +52,6 @@ def test_prediction_rejects_bad_sparse():
         FlowPrediction(*arrays, sparse=SparseCorrespondences(np.zeros((2, 2)), np.zeros((2, 2)), np.array([1.0, -1.0])))
     with pytest.raises(ValueError, match="points_s"):
         FlowPrediction(*arrays, sparse=SparseCorrespondences(np.zeros((2, 2)), np.zeros((3, 2)), np.ones(2)))
-
-
-def test_check_image_pair_names_the_bad_argument():
-    good = np.zeros((4, 6, 3), np.float32)
-    with pytest.raises(InputError, match="same size"):
-        check_image_pair(good, np.zeros((4, 5, 3)))
-    with pytest.raises(InputError, match="image_r"):
-        check_image_pair(np.zeros((4, 6)), good)
-    with pytest.raises(InputError, match="image_s"):
-        check_image_pair(good, np.full((4, 6, 3), 2.0))
-    with pytest.raises(InputError, match="image_s"):
-        check_image_pair(good, np.full((4, 6, 3), np.nan))
-    image_r, image_s = check_image_pair(good.astype(np.float64), good)
-    assert image_r.dtype == np.float32 and image_s.dtype == np.float32
 
 
 def test_factory_knows_both_backends_and_rejects_others():

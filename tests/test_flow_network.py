@@ -18,7 +18,8 @@ from dtvsfm_jax.flow.network import (
     split_directions,
     warp_features,
 )
-from dtvsfm_jax.train.flow import FlowTrainConfig, PairPool, init_train_state, render_pool, train_step
+from dtvsfm_jax.train.flow import FlowTrainConfig, init_train_state, train_step
+from dtvsfm_jax.train.pair_pool import PairPool, render_pool
 
 TINY = FlowNetConfig(stem_channels=8, pyramid_channels=(12, 16), decoder_channels=(24, 16),
                      uncertainty_channels=(12,), local_radius=2)

@@ -8,15 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dtvsfm_jax.checkpoints.store import load_checkpoint
 from dtvsfm_jax.cli.main import main
 from dtvsfm_jax.data.synthetic import SceneConfig
 from dtvsfm_jax.depth.network import DepthNetConfig
 from dtvsfm_jax.depth.predict import load_depth_model, predict_depth
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.train.checkpoint import load_checkpoint
 from dtvsfm_jax.train.depth import (DepthTrainConfig, depth_l1_loss, init_train_state, make_train_step,
                                     sample_batch, train_depth)
-from dtvsfm_jax.train.flow import render_pool
+from dtvsfm_jax.train.pair_pool import render_pool
 
 #: With the WBA-depth input, so that the proxy WBA depth of training is exercised too.
 TINY_NETWORK = DepthNetConfig(encoder_channels=(8, 12), decoder_channels=(8, 12), attention_level=1,

@@ -8,21 +8,19 @@ import jax
 import numpy as np
 import pytest
 
+from dtvsfm_jax.checkpoints.store import load_checkpoint, load_metadata
 from dtvsfm_jax.cli.main import main
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.learned import LearnedFlow
 from dtvsfm_jax.flow.network import FlowNetConfig
-from dtvsfm_jax.train.checkpoint import load_checkpoint, load_metadata
 from dtvsfm_jax.train.flow import (
     FlowTrainConfig,
-    PairPool,
-    flip_pair,
     ground_truth_flows,
     init_train_state,
-    render_pool,
     sparsification,
     train_flow,
 )
+from dtvsfm_jax.train.pair_pool import PairPool, flip_pair, render_pool
 
 SMALL = FlowNetConfig(stem_channels=4, pyramid_channels=(8,), decoder_channels=(8,), uncertainty_channels=(8,),
                       local_radius=1)
@@ -126,7 +124,7 @@ def test_cli_trains_and_records_the_command(tmp_path, capsys):
         LearnedFlow(tmp_path / "missing.msgpack")
 
 
-def test_packaged_checkpoint_beats_zero_flow_and_ranks_its_errors():
+def test_shipped_checkpoint_beats_zero_flow_and_ranks_its_errors():
     """The shipped checkpoint (trained by ``dtvsfm train flow``) on a held-out synthetic pair."""
     from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 

@@ -22,17 +22,16 @@ from dtvsfm_jax.data.pairs_file import resize_with_intrinsics
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline import TwoViewSfM
 from dtvsfm_jax.result_writer import write_result
+from dtvsfm_jax.validation import check_intrinsics
 
 #: Images smaller than this (either side, in pixels) are refused.
 MIN_IMAGE_SIDE = 32
 
 
 def intrinsics_matrix(values, name: str) -> np.ndarray:
-    """``K`` from ``(fx, fy, cx, cy)``; InputError for a non-positive or non-finite focal length."""
+    """``K`` from ``(fx, fy, cx, cy)``, checked by :func:`dtvsfm_jax.validation.check_intrinsics`."""
     fx, fy, cx, cy = (float(v) for v in values)
-    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
-        raise InputError(f"{name}: focal lengths must be positive and finite, got fx={fx}, fy={fy}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], name)
 
 
 def run_pair(args, image_r, image_s, K_r, K_s, notes: list[str], extra_json=None) -> int:

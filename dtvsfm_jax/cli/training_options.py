@@ -72,7 +72,7 @@ def training_overrides(args, base, network):
 
 def run_training(args, config_class, config_from_args, train) -> int:
     """Resolve the config (default or resumed, then the options), train, report; exit status."""
-    from dtvsfm_jax.train.checkpoint import load_metadata
+    from dtvsfm_jax.checkpoints.store import load_metadata
 
     if args.out is None and args.resume is None:
         raise InputError("--out: give the checkpoint to write (or --resume CKPT to continue one)")

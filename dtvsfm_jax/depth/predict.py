@@ -23,20 +23,21 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtvsfm_jax.checkpoints.shipped import shipped_checkpoint
+from dtvsfm_jax.checkpoints.store import load_checkpoint, load_metadata
 from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.train.checkpoint import load_checkpoint, load_metadata
+from dtvsfm_jax.validation import check_image_pair, check_intrinsics
 from solvers.lie import se3_inverse
 
-#: The checkpoint shipped with the package.
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "depth_small.msgpack"
+#: The checkpoint shipped with the package (it may be missing in a source tree).
+DEFAULT_CHECKPOINT = shipped_checkpoint("depth_small")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -72,20 +73,12 @@ def _jitted_apply(config: DepthNetConfig):
         params, image_r[None], image_s[None], K_r[None], K_s[None], T[None], None if wba is None else wba[None])[0])
 
 
-def _image(name: str, image) -> np.ndarray:
-    array = np.asarray(image, dtype=np.float32)
-    if array.ndim != 3 or array.shape[2] != 3:
-        raise InputError(f"{name} must be an (H, W, 3) RGB image, got shape {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise InputError(f"{name} contains NaN or inf")
-    return array
-
-
-def _matrix(name: str, value, shape: tuple[int, int]) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
-    if array.shape != shape or not np.all(np.isfinite(array)):
-        raise InputError(f"{name} must be a finite {shape[0]}x{shape[1]} matrix, got shape {array.shape}")
-    return array
+def _pose(T_0to1) -> np.ndarray:
+    """``T_0to1`` as a float64 4x4 array; InputError when it is not a finite 4x4 matrix."""
+    T = np.asarray(T_0to1, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"T_0to1 must be a finite 4x4 matrix, got shape {T.shape}")
+    return T
 
 
 def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, wba_depth=None) -> np.ndarray:
@@ -94,7 +87,7 @@ def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, w
     Args:
       model_state: from :func:`load_depth_model`.
       image_r, image_s: ``(H, W, 3)`` RGB in ``[0, 1]``, the same size.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics with positive focal lengths.
       T_0to1: ``(4, 4)`` reference-to-source pose (``X_s = R X_r + t``); any non-zero
         ``||t||``, normalised here.
       wba_depth: ``(H, W)`` reference depth from the bundle adjustment, in the unit of
@@ -104,11 +97,9 @@ def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, w
     Returns:
       Positive, finite depth (z) in ``[min_depth, max_depth]`` of the network's config.
     """
-    image_r, image_s = _image("image_r", image_r), _image("image_s", image_s)
-    if image_r.shape != image_s.shape:
-        raise InputError(f"image_r and image_s differ in size: {image_r.shape} and {image_s.shape}")
-    K_r, K_s = _matrix("K_r", K_r, (3, 3)), _matrix("K_s", K_s, (3, 3))
-    T = _matrix("T_0to1", T_0to1, (4, 4)).copy()
+    image_r, image_s = check_image_pair(image_r, image_s)
+    K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
+    T = _pose(T_0to1).copy()
     norm = float(np.linalg.norm(T[:3, 3]))
     if not norm > 0.0:
         raise InputError("T_0to1 has a zero translation: two-view depth is undefined without a baseline")
@@ -133,5 +124,5 @@ def predict_source_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_
     ``predict_depth(model_state, image_s, image_r, K_s, K_r, T_0to1^{-1}, wba_depth_s)``;
     ``wba_depth_s`` is the source view's WBA depth in the unit of the given ``t``.
     """
-    T_1to0 = np.asarray(se3_inverse(jnp.asarray(_matrix("T_0to1", T_0to1, (4, 4)))))
+    T_1to0 = np.asarray(se3_inverse(jnp.asarray(_pose(T_0to1))))
     return predict_depth(model_state, image_s, image_r, K_s, K_r, T_1to0, wba_depth_s)

@@ -9,7 +9,6 @@ from dtvsfm_jax.flow.base import (
     FlowBackend,
     FlowPrediction,
     SparseCorrespondences,
-    check_image_pair,
     make_flow_backend,
 )
 
@@ -18,6 +17,5 @@ __all__ = [
     "FlowBackend",
     "FlowPrediction",
     "SparseCorrespondences",
-    "check_image_pair",
     "make_flow_backend",
 ]

@@ -112,24 +112,6 @@ class FlowBackend(Protocol):
         ...
 
 
-def check_image_pair(image_r, image_s) -> tuple[np.ndarray, np.ndarray]:
-    """Both images as float32 ``(H, W, 3)`` arrays in ``[0, 1]``; InputError when they are not.
-
-    Non-finite pixel values are rejected rather than guessed at.
-    """
-    images = []
-    for name, image in (("image_r", image_r), ("image_s", image_s)):
-        array = np.asarray(image, dtype=np.float32)
-        if array.ndim != 3 or array.shape[2] != 3:
-            raise InputError(f"{name} must be an (H, W, 3) RGB image, got shape {array.shape}")
-        if not np.all(np.isfinite(array)) or array.min() < 0.0 or array.max() > 1.0:
-            raise InputError(f"{name} must be finite with values in [0, 1]")
-        images.append(array)
-    if images[0].shape != images[1].shape:
-        raise InputError(f"image_r {images[0].shape} and image_s {images[1].shape} must have the same size")
-    return images[0], images[1]
-
-
 #: Backend name -> (module path, class name). The class is built as ``cls(**options)``.
 FLOW_BACKENDS: dict[str, tuple[str, str]] = {
     "classical": ("dtvsfm_jax.flow.classical", "ClassicalFlow"),

@@ -39,11 +39,12 @@ import dataclasses
 import numpy as np
 
 from dtvsfm_jax.flow import photometric
-from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences, check_image_pair
+from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences
 from dtvsfm_jax.flow.confidence import ConfidenceConfig, confidence_factors
 from dtvsfm_jax.flow.local_alignment import LocalAlignmentConfig, alignment_hypotheses
 from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinement, PrewarpRefinementConfig
 from dtvsfm_jax.flow.sparse_matching import SparseMatchingConfig, estimate_fundamental, match_and_verify
+from dtvsfm_jax.validation import check_image_pair
 
 #: Fixed seed of the random subsets of dense pixels (results are deterministic).
 SUBSET_SEED = 0

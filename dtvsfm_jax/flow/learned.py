@@ -15,32 +15,28 @@ or motions than it has seen are outside what it has learned.
 from __future__ import annotations
 
 import os
-from importlib import resources
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtvsfm_jax.checkpoints.shipped import shipped_checkpoint
+from dtvsfm_jax.checkpoints.store import load_checkpoint, load_metadata
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.flow.base import FlowPrediction, check_image_pair
+from dtvsfm_jax.flow.base import FlowPrediction
 from dtvsfm_jax.flow.network import FlowNetConfig, FlowNetwork, predict_flow_and_confidence
-from dtvsfm_jax.train.checkpoint import load_checkpoint, load_metadata
+from dtvsfm_jax.validation import check_image_pair
 
-#: File name of the packaged checkpoint inside ``dtvsfm_jax/checkpoints``.
-PACKAGED_CHECKPOINT = "flow_small.msgpack"
-
-
-def packaged_checkpoint() -> Path:
-    """Path of the checkpoint shipped with the package (it may be missing in a source tree)."""
-    return Path(str(resources.files("dtvsfm_jax") / "checkpoints" / PACKAGED_CHECKPOINT))
+#: The checkpoint shipped with the package (it may be missing in a source tree).
+DEFAULT_CHECKPOINT = shipped_checkpoint("flow_small")
 
 
 class LearnedFlow:
     """Flow backend running the trained network; see the module docstring."""
 
     def __init__(self, checkpoint: str | os.PathLike | None = None):
-        path = Path(checkpoint) if checkpoint is not None else packaged_checkpoint()
+        path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         if not path.is_file():
             raise InputError(f"{path}: flow checkpoint not found (write one with `dtvsfm train flow --out {path}`)")
         metadata = load_metadata(path)

@@ -1,5 +1,7 @@
-"""Training loops of the networks (optax) and their checkpoints.
+"""Training loops of the networks (optax).
 
-:mod:`.flow` trains the flow network on synthetic scenes; :mod:`.checkpoint` writes and
-reads the msgpack + JSON checkpoints every loop uses.
+:mod:`.flow` and :mod:`.depth` train the flow and depth networks on synthetic scenes
+(:mod:`.pair_pool` renders and augments the pairs both use); :mod:`.schedule` and
+:mod:`.training_run` hold the optimiser and the resumption shared by every loop. The
+checkpoints they write are :mod:`dtvsfm_jax.checkpoints.store`'s.
 """

@@ -1,11 +1,11 @@
 """Training of the pose-conditioned depth network (:mod:`dtvsfm_jax.depth.network`) on synthetic scenes.
 
-Data. Pairs are rendered once per run (:func:`dtvsfm_jax.train.flow.render_pool`) from
+Data. Pairs are rendered once per run (:func:`dtvsfm_jax.train.pair_pool.render_pool`) from
 the seeds ``train_seed_start + [0, num_train_pairs)``; validation uses the disjoint
 held-out seeds ``val_seed_start + [0, num_val_pairs)``. A batch draws, from
 ``numpy.random.default_rng((seed, step))`` (so a resumed run sees the same batches),
 pairs, a random horizontal and vertical flip of each
-(:func:`dtvsfm_jax.train.flow.flip_pair`) and a random direction: the reference view
+(:func:`dtvsfm_jax.train.pair_pool.flip_pair`) and a random direction: the reference view
 is view 0 with ``T_0to1`` or view 1 with ``T_0to1^{-1}``.
 
 Scale. Two-view depth is known up to the scale of the translation. The network is fed
@@ -25,7 +25,7 @@ fraction ``wba_dropout`` of the pixels set to 0 (unknown).
 Data split, optimiser (gradient clipping, AdamW, warm-up and cosine schedule) and
 bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
 
-Checkpoints (:mod:`dtvsfm_jax.train.checkpoint`): the state ``{"params", "opt_state",
+Checkpoints (:mod:`dtvsfm_jax.checkpoints.store`): the state ``{"params", "opt_state",
 "step"}`` and a sidecar with the configuration, the step, the command of every run that
 contributed (with its wall time), the total training wall time and the validation
 results (the mean loss and DeMoN's L1-inv, sc-inv and L1-rel with the ground-truth pose).
@@ -46,9 +46,9 @@ from tqdm import tqdm
 from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.metrics.depth import depth_errors
-from dtvsfm_jax.train.flow import PairPool, flip_pair, render_pool
+from dtvsfm_jax.train.pair_pool import PairPool, flip_pair, render_pool
 from dtvsfm_jax.train.schedule import TrainSchedule, make_optimizer
-from dtvsfm_jax.train.training_run import TrainingRun
+from dtvsfm_jax.train.training_run import TrainResult, TrainingRun
 from solvers.lie import se3_inverse
 
 #: Sidecar field naming what a checkpoint holds.
@@ -209,14 +209,6 @@ def evaluate_depth(params, config: DepthTrainConfig, batches: list[DepthBatch]) 
     return {"loss": float(np.mean(losses)), "l1_inv": float(np.mean([e.l1_inv for e in errors])),
             "sc_inv": float(np.mean([e.sc_inv for e in errors])),
             "l1_rel": float(np.mean([e.l1_rel for e in errors]))}
-
-
-class TrainResult(NamedTuple):
-    """Final state, the validation log and the sidecar metadata written last."""
-
-    state: dict
-    validation: list
-    metadata: dict
 
 
 def train_depth(config: DepthTrainConfig, checkpoint_path, *, resume_from=None, command: str = "",

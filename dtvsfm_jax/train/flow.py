@@ -1,14 +1,13 @@
 """Training of the flow network (:mod:`dtvsfm_jax.flow.network`) on synthetic scenes.
 
-Data. Training pairs are rendered once per run by
-:func:`dtvsfm_jax.data.synthetic.render_pair` from the seeds
+Data. Training pairs are rendered once per run
+(:func:`dtvsfm_jax.train.pair_pool.render_pool`) from the seeds
 ``train_seed_start + [0, num_train_pairs)``; validation uses the disjoint held-out
 seeds ``val_seed_start + [0, num_val_pairs)``. A batch draws pairs and a random
-horizontal and vertical flip of each from ``numpy.random.default_rng((seed, step))``,
-so a run is reproducible step by step and a resumed run sees the same batches. A flip
-mirrors the images, depths and visibility masks and adjusts the camera: with
-``S = diag(-1, 1, 1, 1)`` (x flip) ``T' = S T S``, ``c_x' = W - 1 - c_x`` and the skew
-changes sign (likewise for y).
+horizontal and vertical flip of each (:func:`dtvsfm_jax.train.pair_pool.flip_pair`,
+which keeps the camera consistent with the mirrored images) from
+``numpy.random.default_rng((seed, step))``, so a run is reproducible step by step and
+a resumed run sees the same batches.
 
 Ground truth is induced on the fly, inside the jitted step, from the ground-truth pose
 and depth (the paper's Eq. 2, :func:`dtvsfm_jax.geometry.induced_flow`):
@@ -24,7 +23,7 @@ level has weight 1).
 Data split, optimiser (gradient clipping, AdamW, warm-up and cosine schedule) and
 bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
 
-Checkpoints (:mod:`dtvsfm_jax.train.checkpoint`): the state ``{"params", "opt_state",
+Checkpoints (:mod:`dtvsfm_jax.checkpoints.store`): the state ``{"params", "opt_state",
 "step"}`` and a sidecar with the configuration, the step, the command of every run
 that contributed (with its wall time) and the validation results.
 """
@@ -33,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,7 +39,6 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.flow.mixture import (
     confidence,
     mixture_from_logits,
@@ -49,8 +46,9 @@ from dtvsfm_jax.flow.mixture import (
 )
 from dtvsfm_jax.flow.network import FlowNetConfig, FlowNetwork
 from dtvsfm_jax.geometry import induced_flow
+from dtvsfm_jax.train.pair_pool import PairPool, flip_pair, render_pool
 from dtvsfm_jax.train.schedule import TrainSchedule, make_optimizer
-from dtvsfm_jax.train.training_run import TrainingRun
+from dtvsfm_jax.train.training_run import TrainResult, TrainingRun
 from solvers.lie import se3_inverse
 
 #: Sidecar field naming what a checkpoint holds.
@@ -71,48 +69,6 @@ class FlowTrainConfig(TrainSchedule):
     network: FlowNetConfig = FlowNetConfig()
     level_weight_decay: float = 0.5
     confident_threshold: float = 0.5
-
-
-class PairPool(NamedTuple):
-    """Rendered pairs stacked on the first axis; views on the second (0 = r, 1 = s)."""
-
-    images: np.ndarray  # (N, 2, H, W, 3) float32
-    depths: np.ndarray  # (N, 2, H, W) float32
-    visible: np.ndarray  # (N, 2, H, W) bool: seen by the other camera (not occluded)
-    K: np.ndarray  # (N, 3, 3) float32
-    T_0to1: np.ndarray  # (N, 4, 4) float32
-
-
-def render_pool(seeds, scene: SceneConfig, progress: bool = True, description: str = "render") -> PairPool:
-    """Render the pairs of ``seeds`` into a :class:`PairPool`."""
-    pairs = [render_pair(int(seed), scene) for seed in tqdm(seeds, desc=description, disable=not progress)]
-    return PairPool(
-        images=np.stack([np.stack([p.image_r, p.image_s]) for p in pairs]).astype(np.float32),
-        depths=np.stack([np.stack([p.depth_r, p.depth_s]) for p in pairs]).astype(np.float32),
-        visible=np.stack([np.stack([p.valid_r, p.valid_s]) for p in pairs]),
-        K=np.stack([p.K for p in pairs]).astype(np.float32),
-        T_0to1=np.stack([p.T_0to1 for p in pairs]).astype(np.float32),
-    )
-
-
-def flip_pair(pool: PairPool, index: int, flip_x: bool, flip_y: bool) -> PairPool:
-    """Pair ``index`` of ``pool`` (no batch axis), mirrored left-right and/or up-down."""
-    images, depths, visible = pool.images[index], pool.depths[index], pool.visible[index]
-    K, T = pool.K[index].copy(), pool.T_0to1[index].copy()
-    height, width = depths.shape[1:]
-    for flip, axis, size in ((flip_x, 0, width), (flip_y, 1, height)):
-        if not flip:
-            continue
-        pixel_axis = 2 - axis  # x runs along array axis 2 of (view, H, W), y along axis 1
-        images = np.flip(images, axis=pixel_axis)
-        depths = np.flip(depths, axis=pixel_axis)
-        visible = np.flip(visible, axis=pixel_axis)
-        S = np.ones(4, np.float32)
-        S[axis] = -1.0
-        T = S[:, None] * T * S[None, :]
-        K[axis, 2] = size - 1 - K[axis, 2]
-        K[0, 1] = -K[0, 1]
-    return PairPool(np.ascontiguousarray(images), np.ascontiguousarray(depths), np.ascontiguousarray(visible), K, T)
 
 
 def sample_batch(pool: PairPool, config: FlowTrainConfig, step: int) -> PairPool:
@@ -223,14 +179,6 @@ def evaluate_flow(params, network_config: FlowNetConfig, pool: PairPool, batch_s
         "oracle_auc": curves["oracle_auc"],
         "confident_threshold": confident_threshold,
     }
-
-
-class TrainResult(NamedTuple):
-    """Final state, the validation log and the sidecar metadata written last."""
-
-    state: dict
-    validation: list
-    metadata: dict
 
 
 def _json_ready(metrics: dict) -> dict:

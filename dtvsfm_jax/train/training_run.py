@@ -4,15 +4,25 @@ A :class:`TrainingRun` starts from a fresh state or, with ``resume_from``, from 
 checkpoint of the same model whose network configuration equals the requested one; it
 keeps the run history (one entry per invocation: command, steps, wall time) and the
 validation log, and writes both into the checkpoint's JSON sidecar with every checkpoint.
+A loop returns a :class:`TrainResult`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
+from dtvsfm_jax.checkpoints.store import load_checkpoint, load_metadata, save_checkpoint
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.train.checkpoint import load_checkpoint, load_metadata, save_checkpoint
+
+
+class TrainResult(NamedTuple):
+    """What a training loop returns: final state, the validation log and the sidecar metadata written last."""
+
+    state: dict
+    validation: list
+    metadata: dict
 
 
 class TrainingRun:
