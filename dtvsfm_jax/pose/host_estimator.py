@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.validation import check_intrinsics
 
 #: OpenCV robust estimators by name.
 OPENCV_METHODS = {
@@ -114,18 +115,13 @@ def _check_inputs(points_r, points_s, K_r, K_s, weights):
     points_s = np.asarray(points_s, np.float64)
     if points_r.ndim != 2 or points_r.shape[1] != 2 or points_s.shape != points_r.shape:
         raise InputError(f"points_r and points_s must both be (N, 2), got {points_r.shape} and {points_s.shape}")
-    Ks = []
-    for name, K in (("K_r", K_r), ("K_s", K_s)):
-        K = np.asarray(K, np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise InputError(f"{name} must be a finite 3x3 intrinsic matrix with positive focal lengths")
-        Ks.append(K)
+    K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
     if weights is None:
         weights = np.ones(points_r.shape[0])
     weights = np.asarray(weights, np.float64)
     if weights.shape != points_r.shape[:1]:
         raise InputError(f"weights must be ({points_r.shape[0]},), got {weights.shape}")
-    return points_r, points_s, Ks[0], Ks[1], weights
+    return points_r, points_s, K_r, K_s, weights
 
 
 def _to_virtual_camera(K_0, K, pixels):
