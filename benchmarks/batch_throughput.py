@@ -40,7 +40,6 @@ import os
 import subprocess
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 #: Rendered pairs, repeated to fill a batch.
@@ -67,9 +66,9 @@ QUICK = ThroughputConfig(batches=(1, 4, 16), device_counts=(1, 2), device_batch=
 
 
 def _pipeline_config():
-    from dtvsfm_jax.pipeline.config import PipelineConfig
+    from dtvsfm_jax.pipeline.batched import BATCHED_CONFIG
 
-    return PipelineConfig(ransac_backend="jax")
+    return BATCHED_CONFIG
 
 
 def _inputs(batch: int) -> dict:
@@ -118,36 +117,27 @@ def _stage_profile(data: dict, batch: int, repeats: int, config) -> dict:
     import jax.numpy as jnp
 
     from dtvsfm_jax.pipeline.batched import estimate_poses, pair_keys
-    from dtvsfm_jax.pipeline.bundle_refinement import bundle_adjust_and_refine
-    from dtvsfm_jax.pipeline.correspondences import sample_grid_top_k
-    from dtvsfm_jax.pipeline.post_flow import ransac_config
-    from dtvsfm_jax.pose.ransac import estimate_essential_ransac
-    from dtvsfm_jax.wba import WBAConfig
+    from dtvsfm_jax.pipeline.bundle_refinement import DirectionSites, ExtraSites, bundle_adjust_and_refine
+    from dtvsfm_jax.pipeline.initial_pose import DenseFlow, jax_initial_pose, padded_sparse_matches
     from solvers.compilation import jit as solver_jit
 
     inputs = {k: jnp.asarray(v) for k, v in _slice(data, batch).items()}
     keys = pair_keys(jax.random.key(config.seed), batch)
 
+    no_sparse = padded_sparse_matches(None)
+
     def ransac_stage(flow_r2s, flow_s2r, conf_r, conf_s, K_r, K_s, key):
-        key_r, key_s, key_ransac = jax.random.split(key, 3)
-        sample = partial(sample_grid_top_k, gamma=config.gamma, grid_cells=config.grid_cells,
-                         per_cell=config.samples_per_cell)
-        points_r, points_s, weights = sample(flow_r2s, conf_r, key=key_r)
-        back_s, back_r, back_weights = sample(flow_s2r, conf_s, key=key_s)
-        points_r, points_s = jnp.concatenate([points_r, back_r]), jnp.concatenate([points_s, back_s])
-        weights = jnp.concatenate([weights, back_weights])
-        return estimate_essential_ransac(points_r, points_s, K_r, K_s, key_ransac, weights=(weights > 0).astype(
-            flow_r2s.dtype), config=ransac_config(config)).T_0to1
+        flow = DenseFlow(flow_r2s, flow_s2r, conf_r, conf_s)
+        return jax_initial_pose(flow, K_r, K_s, no_sparse, key, config).T
 
     estimate = estimate_poses(**_slice(data, batch), key=jax.random.key(config.seed), config=config)
     weight_r, weight_s = estimate.mask_r * inputs["confidences_r"], estimate.mask_s * inputs["confidences_s"]
-    empty = (jnp.zeros((0, 2)), jnp.zeros((0, 2)), jnp.zeros((0,)))
+    empty = ExtraSites(jnp.zeros((0, 2)), jnp.zeros((0, 2)), jnp.zeros((0,)))
 
     def wba_stage(T0, flow_r2s, flow_s2r, w_r, w_s, K_r, K_s):
-        return bundle_adjust_and_refine(T0, flow_r2s, flow_s2r, w_r, w_s, K_r, K_s, empty, empty,
-                                        refinement_iterations=config.refinement_iterations,
-                                        rbf_sigma=config.rbf_sigma, flow_mix=config.flow_mix,
-                                        wba_config=WBAConfig(iterations=config.wba_iterations)).T
+        return bundle_adjust_and_refine(T0, DirectionSites(flow_r2s, w_r, empty), DirectionSites(flow_s2r, w_s, empty),
+                                        K_r, K_s, refinement=config.refinement, wba=config.wba,
+                                        depth_start=config.wba_depth_start).T
 
     ransac_args = (inputs["flows_r2s"], inputs["flows_s2r"], inputs["confidences_r"], inputs["confidences_s"],
                    inputs["K_r"], inputs["K_s"], keys)
@@ -173,6 +163,7 @@ def worker(devices: int, config: ThroughputConfig, profile: bool) -> dict:
     import jax.numpy as jnp
 
     from dtvsfm_jax.pipeline.batched import batch_mesh, estimate_poses, pair_keys
+    from dtvsfm_jax.pipeline.initial_pose import DenseFlow, padded_sparse_matches
     from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow
 
     assert len(jax.devices()) == devices, jax.devices()
@@ -191,12 +182,13 @@ def worker(devices: int, config: ThroughputConfig, profile: bool) -> dict:
                       "median_ms": median_ms, "runs_ms": runs, "compile_ms": compile_ms})
         print(json.dumps(cases[-1]), file=sys.stderr, flush=True)
 
-    per_pair = [[jnp.asarray(data[name][b]) for name in ("flows_r2s", "flows_s2r", "confidences_r", "confidences_s",
-                                                          "K_r", "K_s")] for b in range(config.loop_pairs)]
-    keys = pair_keys(key, config.loop_pairs)
+    per_pair = [(DenseFlow(*(jnp.asarray(data[name][b])
+                             for name in ("flows_r2s", "flows_s2r", "confidences_r", "confidences_s"))),
+                 jnp.asarray(data["K_r"][b]), jnp.asarray(data["K_s"][b])) for b in range(config.loop_pairs)]
+    keys, no_sparse = pair_keys(key, config.loop_pairs), padded_sparse_matches(None)
     compile_ms, median_ms, runs = _time(
-        lambda: [estimate_pose_from_flow(*per_pair[b], keys[b], config=pipeline).T for b in range(config.loop_pairs)],
-        config.repeats)
+        lambda: [estimate_pose_from_flow(*per_pair[b], no_sparse, keys[b], config=pipeline).T
+                 for b in range(config.loop_pairs)], config.repeats)
     cases.append({"mode": "loop", "batch": config.loop_pairs, "devices": devices,
                   "pairs_per_s": 1e3 * config.loop_pairs / median_ms, "median_ms": median_ms, "runs_ms": runs,
                   "compile_ms": compile_ms})

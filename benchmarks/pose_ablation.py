@@ -55,12 +55,13 @@ import numpy as np
 
 from dtvsfm_jax.data.pairs_file import read_pairs
 from dtvsfm_jax.data.synthetic import SceneConfig, SyntheticPair, render_pair
-from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.evaluation.sift_baseline import SiftBaselineConfig, SiftEssentialBaseline
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
+from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
@@ -158,7 +159,8 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     for directions, backward in (("forward flow", False), ("forward-backward flow", True)):
         results = {}
         for label, mode in MASKS.items():
-            config = dataclasses.replace(base, use_backward_flow=backward, mask_mode=mode, refinement_iterations=0)
+            config = replace_fields(base, {"use_backward_flow": backward, "mask.mode": mode,
+                                           "refinement.iterations": 0})
             results[label] = run_rows(config)
         add_row(f"RANSAC, {directions}, confidence mask", results["confidence"], lambda p: p[0])
         for label in MASKS:
@@ -166,28 +168,28 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
             if best is None or rows[-1]["auc@20"] > best[0]:
                 best = (rows[-1]["auc@20"], backward, MASKS[label], rows[-1]["method"])
     _, backward, mode, best_name = best
-    refined_config = dataclasses.replace(base, use_backward_flow=backward, mask_mode=mode,
-                                         refinement_iterations=REFINEMENT_ROUNDS)
-    unrefined = dataclasses.replace(refined_config, refinement_iterations=0)
+    refined_config = replace_fields(base, {"use_backward_flow": backward, "mask.mode": mode,
+                                           "refinement.iterations": REFINEMENT_ROUNDS})
+    unrefined = replace_fields(refined_config, {"refinement.iterations": 0})
     refined = run_rows(refined_config)
     for k in range(REFINEMENT_ROUNDS + 1):
         add_row(f"{best_name}, {k} refinement iterations", refined, lambda p, k=k: p[1][k])
-    for variant, overrides in (("network depth", {"refinement_depth": "network"}),
-                               ("the paper's start", {"ransac_polish_iterations": 0, "wba_depth_start": "ones"})):
-        per_pair = run_rows(dataclasses.replace(refined_config, **overrides))
+    for variant, overrides in (("network depth", {"refinement.depth": "network"}),
+                               ("the paper's start", {"ransac.polish_iterations": 0, "wba_depth_start": "ones"})):
+        per_pair = run_rows(replace_fields(refined_config, overrides))
         for k in range(REFINEMENT_ROUNDS + 1):
             add_row(f"{best_name}, {variant}, {k} refinement iterations", per_pair, lambda p, k=k: p[1][k])
     # The same solver budget without refinement: is a gain the refinement's, or more iterations'?
-    budget = (REFINEMENT_ROUNDS + 1) * base.wba_iterations
-    longer = run_rows(dataclasses.replace(unrefined, wba_iterations=budget))
+    budget = (REFINEMENT_ROUNDS + 1) * base.wba.solver.max_iterations
+    longer = run_rows(replace_fields(unrefined, {"wba.solver.max_iterations": budget}))
     add_row(f"{best_name}, 0 refinement iterations, {budget} WBA iterations", longer, lambda p: p[1][0])
     # One start of the depths instead of the default's two (the paper's ones, and the triangulation).
     for start in ("ones", "triangulated"):
-        single = run_rows(dataclasses.replace(unrefined, wba_depth_start=start))
+        single = run_rows(replace_fields(unrefined, {"wba_depth_start": start}))
         add_row(f"{best_name}, 0 refinement iterations, depths started {start}", single, lambda p: p[1][0])
     seed_rows, change = [], {"rotation": [], "translation": []}
     for seed in RANSAC_SEEDS:
-        per_pair = refined if seed == base.seed else run_rows(dataclasses.replace(refined_config, seed=seed))
+        per_pair = refined if seed == base.seed else run_rows(replace_fields(refined_config, {"seed": seed}))
         add_row(f"{best_name}, 0 refinement iterations, RANSAC seed {seed}", per_pair, lambda p: p[1][0])
         seed_rows.append(rows[-1])
         add_row(f"{best_name}, {REFINEMENT_ROUNDS} refinement iterations, RANSAC seed {seed}", per_pair,
@@ -206,13 +208,14 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
           + " ".join(f"{c:+.1f}%" for c in change["rotation"]) + ", translation "
           + " ".join(f"{c:+.1f}%" for c in change["translation"]), flush=True)
     add_row(f"{best_name}, 0 refinement iterations, JAX RANSAC backend",
-            run_rows(dataclasses.replace(unrefined, ransac_backend="jax", ransac_plane_hypotheses=128)),
+            run_rows(replace_fields(unrefined, {"ransac": dataclasses.replace(JAX_RANSAC, num_plane_hypotheses=128)})),
             lambda p: p[1][0])
     if importlib.util.find_spec("poselib") is not None:
         add_row(f"{best_name}, 0 refinement iterations, poselib estimator",
-                run_rows(dataclasses.replace(unrefined, ransac_method="poselib")), lambda p: p[1][0])
+                run_rows(replace_fields(unrefined, {"ransac.estimator.method": "poselib"})), lambda p: p[1][0])
     if truths is not None:
-        oracle_flows = [oracle_reweighted(flow, truth, base.rbf_sigma) for flow, truth in zip(flows, truths)]
+        oracle_flows = [oracle_reweighted(flow, truth, base.refinement.rbf_sigma)
+                        for flow, truth in zip(flows, truths)]
         add_row(f"{best_name}, 0 refinement iterations, oracle re-weighting", run_rows(unrefined, oracle_flows),
                 lambda p: p[1][0])
 

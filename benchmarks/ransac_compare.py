@@ -52,7 +52,8 @@ import numpy as np
 from dtvsfm_jax.data.images import read_image
 from dtvsfm_jax.data.pairs_file import read_pairs, resize_with_intrinsics
 from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig, make_correspondences
-from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
 from dtvsfm_jax.evaluation.sift_baseline import SIFT_FEATURES, SIFT_RATIO, ratio_test_matches
 from dtvsfm_jax.metrics.pose import DEFAULT_THRESHOLDS_DEG, pose_auc, pose_error
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac

@@ -15,11 +15,14 @@ from dtvsfm_jax.flow.base import FlowPrediction
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.batched import estimate_poses, pair_keys
+from dtvsfm_jax.pipeline.config import JAX_RANSAC, RefinementConfig, SampleConfig, replace_fields
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, padded_sparse_matches
 from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow
 
 #: Small problem: few hypotheses, iterations and one refinement round keep compilation short.
-CONFIG = PipelineConfig(ransac_backend="jax", ransac_hypotheses=256, wba_iterations=5, refinement_iterations=1,
-                        samples_per_cell=32)
+CONFIG = replace_fields(PipelineConfig(ransac=JAX_RANSAC, refinement=RefinementConfig(iterations=1),
+                                       sampling=SampleConfig(samples_per_cell=32)),
+                        {"ransac.num_hypotheses": 256, "wba.solver.max_iterations": 5})
 
 
 def _noisy_flows(seeds, size=(64, 48)):
@@ -36,13 +39,20 @@ def _noisy_flows(seeds, size=(64, 48)):
     }
 
 
+def _single_pair(batch, b, key):
+    """The per-pair JAX pipeline on pair ``b`` of ``batch`` (no sparse matches, like the batch)."""
+    flow = DenseFlow(*(batch[name][b] for name in ("flows_r2s", "flows_s2r", "confidences_r", "confidences_s")))
+    return estimate_pose_from_flow(flow, batch["K_r"][b], batch["K_s"][b], padded_sparse_matches(None), key,
+                                   config=CONFIG)
+
+
 def test_batched_equals_per_pair_and_is_accurate():
     pairs, batch = _noisy_flows([1, 2])
     key = jax.random.key(CONFIG.seed)
     result = estimate_poses(**batch, key=key, config=CONFIG)
     keys = pair_keys(key, 2)
     for b, pair in enumerate(pairs):
-        single = estimate_pose_from_flow(*(batch[name][b] for name in batch), keys[b], config=CONFIG)
+        single = _single_pair(batch, b, keys[b])
         np.testing.assert_allclose(result.T[b], single.T, atol=1e-4)
         np.testing.assert_allclose(result.depth_r[b], single.depth_r, rtol=1e-3, atol=1e-3)
         assert bool(result.success[b])
@@ -58,8 +68,7 @@ def test_two_view_sfm_with_jax_ransac_is_the_batch_of_one():
                               batch["confidences_s"][0])
 
     result = TwoViewSfM(CONFIG, flow_backend=backend).run(pairs[0].image_r, pairs[0].image_s, pairs[0].K, pairs[0].K)
-    single = estimate_pose_from_flow(*(batch[name][0] for name in batch),
-                                     pair_keys(jax.random.key(CONFIG.seed), 1)[0], config=CONFIG)
+    single = _single_pair(batch, 0, pair_keys(jax.random.key(CONFIG.seed), 1)[0])
     np.testing.assert_allclose(result.T_0to1, single.T, atol=1e-6)
     assert result.flags["ransac_method"] == "jax"
 
@@ -107,3 +116,12 @@ def test_mismatched_shapes_raise_input_error():
     batch["flows_s2r"] = batch["flows_s2r"][:, :-1]
     with pytest.raises(InputError, match="flows_s2r"):
         estimate_poses(**batch, config=CONFIG)
+
+
+def test_the_batched_path_refuses_what_it_cannot_run():
+    """The host RANSAC and the network's refinement depth (which needs images) are refused with a clear message."""
+    _, batch = _noisy_flows([1])
+    with pytest.raises(InputError, match="must be a RansacConfig"):
+        estimate_poses(**batch, config=PipelineConfig())
+    with pytest.raises(InputError, match="refinement depth must be 'wba'"):
+        estimate_poses(**batch, config=replace_fields(CONFIG, {"refinement.depth": "network"}))

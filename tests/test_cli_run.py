@@ -1,6 +1,7 @@
 """The ``dtvsfm run`` and ``dtvsfm demo`` commands, in-process, on small synthetic images."""
 
 import argparse
+import dataclasses
 import json
 
 import cv2
@@ -11,6 +12,9 @@ from dtvsfm_jax.cli.main import main
 from dtvsfm_jax.cli.pipeline_options import add_pipeline_arguments, config_from_args
 from dtvsfm_jax.data.images import write_image
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
+from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.pipeline import PipelineConfig
+from dtvsfm_jax.pipeline.config import JAX_RANSAC
 from dtvsfm_jax.result_writer import read_ply_vertices
 
 
@@ -121,8 +125,15 @@ def test_pipeline_options_reach_the_config():
     config = config_from_args(parser.parse_args(
         ["--refinement-depth", "network", "--rbf-sigma", "0.5", "--ransac-polish-iterations", "0",
          "--wba-depth-start", "ones", "--refinement-iterations", "2", "--forward-only", "--ransac-seed", "4"]))
-    assert (config.refinement_depth, config.rbf_sigma, config.ransac_polish_iterations, config.wba_depth_start,
-            config.refinement_iterations, config.use_backward_flow, config.seed) == ("network", 0.5, 0, "ones", 2,
-                                                                                  False, 4)
+    assert (config.refinement.depth, config.refinement.rbf_sigma, config.ransac.polish_iterations,
+            config.wba_depth_start, config.refinement.iterations, config.use_backward_flow,
+            config.seed) == ("network", 0.5, 0, "ones", 2, False, 4)
+    assert config.ransac_backend == "opencv" and config.mask == PipelineConfig().mask
+    config = config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-polish-iterations", "7",
+                                                 "--wba-iterations", "3", "--gamma", "0.2"]))
+    assert config.ransac == dataclasses.replace(JAX_RANSAC, pose_iterations=7)
+    assert (config.wba.solver.max_iterations, config.mask.gamma) == (3, 0.2)
+    with pytest.raises(InputError, match="--ransac-method applies to the opencv RANSAC backend"):
+        config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-method", "usac_magsac"]))
     with pytest.raises(SystemExit):
         parser.parse_args(["--refinement-depth", "stereo"])

@@ -2,6 +2,7 @@
 
 import importlib.util
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,8 +13,11 @@ from dtvsfm_jax.flow.base import FlowPrediction
 from dtvsfm_jax.geometry import induced_flow, induced_targets
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
-from dtvsfm_jax.pipeline.correspondences import (confident_inlier_mask, epipolar_inliers,
-                                                 sample_grid_correspondences)
+from dtvsfm_jax.pipeline.config import (JAX_RANSAC, HostRansacConfig, MaskConfig, RefinementConfig, SampleConfig,
+                                        replace_fields)
+from dtvsfm_jax.pipeline.correspondences import (cell_index, confident_inlier_mask, epipolar_inliers,
+                                                 sample_grid_correspondences, sample_grid_jax)
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pipeline.refinement import mix_flow, rbf_reweight, refine_sites
 from solvers.lie import se3_inverse
 
@@ -50,8 +54,8 @@ def test_grid_sample_covers_every_cell_and_respects_quantile():
     rng = np.random.default_rng(0)
     confidence = rng.uniform(0, 1, size=(height, width)).astype(np.float32)
     flow = np.zeros((height, width, 2), np.float32)
-    points_from, points_to, conf = sample_grid_correspondences(flow, confidence, gamma=0.1, grid_cells=(4, 4),
-                                                               quantile=0.5, per_cell=20, rng=rng)
+    points_from, points_to, conf = sample_grid_correspondences(
+        flow, confidence, 0.1, SampleConfig(grid_cells=(4, 4), cell_quantile=0.5, samples_per_cell=20), rng)
     assert len(points_from) == 16 * 20
     np.testing.assert_array_equal(points_from, points_to)  # zero flow
     cells = {(int(y // 10), int(x // 15)) for x, y in points_from}
@@ -63,7 +67,7 @@ def test_grid_sample_covers_every_cell_and_respects_quantile():
     # Pixels whose target leaves the image, or below gamma, are never drawn.
     flow[:, : width // 2, 0] = -1000.0
     confidence[:, -5:] = 0.05
-    points_from, points_to, _ = sample_grid_correspondences(flow, confidence, 0.1, (4, 4), 0.0, 1000, rng)
+    points_from, points_to, _ = sample_grid_correspondences(flow, confidence, 0.1, SampleConfig((4, 4), 0.0, 1000), rng)
     assert points_from[:, 0].min() >= width // 2 and points_from[:, 0].max() < width - 5
 
 
@@ -104,7 +108,7 @@ def test_rbf_reweighting_and_mixing_follow_the_formulas():
 
 
 def test_pipeline_recovers_pose_from_noisy_flow(pair):
-    pipeline = TwoViewSfM(PipelineConfig(refinement_iterations=1), flow_backend=NoisyGroundTruthFlow(pair))
+    pipeline = TwoViewSfM(PipelineConfig(refinement=RefinementConfig(iterations=1)), flow_backend=NoisyGroundTruthFlow(pair))
     result = pipeline.run(pair.image_r, pair.image_s, pair.K, pair.K)
     assert not result.failed
     errors = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
@@ -116,15 +120,15 @@ def test_pipeline_recovers_pose_from_noisy_flow(pair):
     good = (result.mask_r > 0) & pair.valid_r
     relative = np.abs(result.depth_r[good] * scale - pair.depth_r[good]) / pair.depth_r[good]
     assert np.median(relative) < 0.05
-    assert set(result.timings_ms) >= {"flow", "ransac", "mask", "wba_and_refinement"}
+    assert set(result.timings_ms) >= {"flow", "ransac", "wba_and_refinement"}
 
 
 def test_refinement_downweights_confident_outliers(pair):
     backend = NoisyGroundTruthFlow(pair, noise_px=0.2, outlier_fraction=0.3)
     runs = {}
     for rounds in (0, 3):
-        result = TwoViewSfM(PipelineConfig(refinement_iterations=rounds, use_backward_flow=False,
-                                           rbf_sigma=1.0), flow_backend=backend).run(
+        result = TwoViewSfM(PipelineConfig(refinement=RefinementConfig(iterations=rounds, rbf_sigma=1.0),
+                                           use_backward_flow=False), flow_backend=backend).run(
             pair.image_r, pair.image_s, pair.K, pair.K)
         runs[rounds] = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
     assert runs[3].pose <= runs[0].pose + 1e-6
@@ -149,26 +153,29 @@ def test_bad_inputs_raise_input_error(pair):
     with pytest.raises(InputError, match="same size"):
         pipeline.run(pair.image_r, pair.image_s[:-2], pair.K, pair.K)
     with pytest.raises(InputError, match="gamma"):
-        PipelineConfig(gamma=2.0)
+        MaskConfig(gamma=2.0)
 
 
 def test_ransac_method_choice_reaches_the_estimator(pair):
     """``ransac_method`` picks the host estimator: USAC_MAGSAC, and poselib where it is installed."""
     methods = ["usac_magsac"] + (["poselib"] if importlib.util.find_spec("poselib") else [])
     for method in methods:
-        config = PipelineConfig(ransac_method=method, refinement_iterations=0)
+        config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method=method)),
+                                refinement=RefinementConfig(iterations=0))
         result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
                                                                                   pair.K, pair.K)
         assert not result.failed and result.flags["ransac_method"] == method
         errors = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
         assert errors.rotation < 0.2 and errors.translation < 1.0
-    with pytest.raises(InputError, match="ransac_method must be one of"):
-        PipelineConfig(ransac_method="magic")
-    with pytest.raises(InputError, match="opencv backend"):
-        PipelineConfig(ransac_backend="jax", ransac_method="usac_magsac")
+    with pytest.raises(InputError, match="unknown essential-matrix method"):
+        EssentialEstimatorConfig(method="magic")
+    with pytest.raises(InputError, match="ransac must be a HostRansacConfig or a RansacConfig"):
+        PipelineConfig(ransac="jax")
     if importlib.util.find_spec("poselib") is None:
+        config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method="poselib")))
         with pytest.raises(InputError, match="optional package poselib"):
-            PipelineConfig(ransac_method="poselib")
+            TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
+                                                                             pair.K, pair.K)
 
 
 def test_wba_keeps_a_nearly_exact_initial_pose(pair):
@@ -176,7 +183,8 @@ def test_wba_keeps_a_nearly_exact_initial_pose(pair):
     iterations end 20 deg off; from the triangulated start, and so with the default "both"
     (which keeps the lower final cost), they stay within 0.2 deg."""
     for start, bound in (("both", 0.2), ("triangulated", 0.2), ("ones", None)):
-        config = PipelineConfig(ransac_method="usac_magsac", refinement_iterations=0, wba_depth_start=start)
+        config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method="usac_magsac")),
+                                refinement=RefinementConfig(iterations=0), wba_depth_start=start)
         result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
                                                                                   pair.K, pair.K)
         assert pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False).rotation < 0.1
@@ -194,14 +202,15 @@ def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair):
     for seed in (0, 1, 2):
         poses = {}
         for iterations in (0, 30):
-            config = PipelineConfig(refinement_iterations=0, ransac_polish_iterations=iterations, seed=seed)
+            config = PipelineConfig(ransac=HostRansacConfig(polish_iterations=iterations),
+                                    refinement=RefinementConfig(iterations=0), seed=seed)
             result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
                                                                                       pair.K, pair.K)
             poses[iterations] = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
         assert poses[0].rotation > 0.2
         assert poses[30].rotation < 0.02 and poses[30].translation < 0.1
-    with pytest.raises(InputError, match="ransac_polish_iterations"):
-        PipelineConfig(ransac_polish_iterations=-1)
+    with pytest.raises(InputError, match="polish_iterations must be non-negative"):
+        HostRansacConfig(polish_iterations=-1)
 
 
 def test_refine_sites_on_the_pixel_grid_is_the_induced_flow_formula(pair):
@@ -228,3 +237,52 @@ def test_refine_sites_on_the_pixel_grid_is_the_induced_flow_formula(pair):
     _, site_weights = refine_sites(T, K, K, jnp.asarray(np.repeat(pixel, 2, 0)), targets, jnp.ones(2),
                                    jnp.full(2, pair.depth_r[31, 40]), (height, width), 1.5, 0.5)
     np.testing.assert_allclose(site_weights, [1.0, np.exp(-36.0 / (2 * 1.5**2))], rtol=1e-4)
+
+
+def test_jax_grid_sample_draws_from_the_same_cells_above_each_cells_quantile():
+    """The JAX sampler keeps the host's cells and quantile rule: every drawn pixel is usable, at or
+    above its cell's quantile, and every cell gives ``samples_per_cell`` distinct pixels."""
+    height, width = 40, 60
+    rng = np.random.default_rng(1)
+    confidence = rng.uniform(0, 1, size=(height, width)).astype(np.float32)
+    flow = np.zeros((height, width, 2), np.float32)
+    sampling = SampleConfig(grid_cells=(4, 4), cell_quantile=0.5, samples_per_cell=20)
+    points, _, weights = sample_grid_jax(jnp.asarray(flow), jnp.asarray(confidence), 0.1, sampling,
+                                         jax.random.key(0))
+    points, weights = np.asarray(points), np.asarray(weights)
+    assert np.all(weights > 0) and len(points) == 16 * 20
+    cells = cell_index(height, width, (4, 4))
+    drawn_cells = cells[points[:, 1].astype(int), points[:, 0].astype(int)]
+    for cell in range(16):
+        usable = confidence[(cells == cell) & (confidence >= 0.1)]
+        in_cell = drawn_cells == cell
+        assert in_cell.sum() == 20 and len(np.unique(points[in_cell], axis=0)) == 20
+        assert weights[in_cell].min() >= np.quantile(usable, 0.5)
+    # The host sampler uses the same cells.
+    host_points, _, _ = sample_grid_correspondences(flow, confidence, 0.1, sampling, np.random.default_rng(0))
+    host_cells = cells[host_points[:, 1].astype(int), host_points[:, 0].astype(int)]
+    np.testing.assert_array_equal(np.bincount(host_cells, minlength=16), np.bincount(drawn_cells, minlength=16))
+
+
+def test_both_ransac_backends_share_the_post_flow_path(pair):
+    """Both RANSAC backends end in the one post-flow path: each reaches the true pose through the
+    same mask, WBA and refinement, and the result carries the same history and flags."""
+    backend = NoisyGroundTruthFlow(pair)
+    poses = {}
+    for name, ransac in (("opencv", HostRansacConfig()), ("jax", JAX_RANSAC)):
+        config = PipelineConfig(ransac=ransac, refinement=RefinementConfig(iterations=1))
+        result = TwoViewSfM(config, flow_backend=backend).run(pair.image_r, pair.image_s, pair.K, pair.K)
+        assert not result.failed and len(result.history) == 2
+        poses[name] = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
+        assert poses[name].rotation < 0.2 and poses[name].translation < 1.0
+        assert result.flags["wba_status"] in ("converged", "max_iterations")
+
+
+def test_replace_fields_rebuilds_every_level_and_checks_it():
+    config = replace_fields(PipelineConfig(), {"mask.mode": "ransac", "refinement.iterations": 0, "seed": 3})
+    assert (config.mask.mode, config.refinement.iterations, config.seed) == ("ransac", 0, 3)
+    assert config.refinement.rbf_sigma == PipelineConfig().refinement.rbf_sigma
+    with pytest.raises(InputError, match="gamma must lie"):
+        replace_fields(PipelineConfig(), {"mask.gamma": -1.0})
+    with pytest.raises(InputError, match="no field 'colour'"):
+        replace_fields(PipelineConfig(), {"mask.colour": 1})

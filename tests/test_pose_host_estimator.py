@@ -6,7 +6,8 @@ import pytest
 
 from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig, make_correspondences
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
 from dtvsfm_jax.metrics.pose import pose_error
 
 

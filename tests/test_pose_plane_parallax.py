@@ -9,7 +9,7 @@ from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig
-from dtvsfm_jax.pipeline.post_flow import ransac_config
+from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
 from dtvsfm_jax.pose.plane_parallax import (epipole_from_parallax, essential_from_plane, four_point_homography,
                                        refine_homography)
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
@@ -94,7 +94,8 @@ def test_ransac_with_plane_hypotheses_recovers_a_pose_the_eight_point_solver_mis
 
 
 def test_pipeline_config_sets_the_plane_hypotheses_of_the_jax_ransac():
-    assert ransac_config(PipelineConfig()).num_plane_hypotheses == 0
-    assert ransac_config(PipelineConfig(ransac_plane_hypotheses=128)).num_plane_hypotheses == 128
-    with pytest.raises(InputError, match="ransac_plane_hypotheses"):
-        PipelineConfig(ransac_plane_hypotheses=-1)
+    assert JAX_RANSAC.num_plane_hypotheses == 0
+    config = replace_fields(PipelineConfig(ransac=JAX_RANSAC), {"ransac.num_plane_hypotheses": 128})
+    assert config.ransac.num_plane_hypotheses == 128 and config.ransac.num_hypotheses == JAX_RANSAC.num_hypotheses
+    with pytest.raises(InputError, match="num_plane_hypotheses"):
+        RansacConfig(num_plane_hypotheses=-1)

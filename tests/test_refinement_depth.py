@@ -12,6 +12,7 @@ from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowPrediction
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
+from dtvsfm_jax.pipeline.config import RefinementConfig
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
 from dtvsfm_jax.train.depth import init_params
 
@@ -36,9 +37,9 @@ def test_network_depths_are_those_of_predict_depth_in_the_unit_of_t(tiny_model):
     T[:3, 3] *= 3.0 / np.linalg.norm(T[:3, 3])
     wba_r = np.where(np.arange(37)[None, :] > 10, pair.depth_r, 0.0).astype(np.float32)  # unit ||t|| = 1
     wba_s = np.where(np.arange(29)[:, None] > 5, pair.depth_s, 0.0).astype(np.float32)
-    inputs = DepthNetworkInputs(tiny_model.params, jnp.asarray(pair.image_r), jnp.asarray(pair.image_s))
-    depth_r, depth_s = jax.jit(network_depths, static_argnums=0)(
-        TINY_NETWORK, inputs, jnp.asarray(T, jnp.float32), jnp.asarray(pair.K, jnp.float32),
+    inputs = DepthNetworkInputs(TINY_NETWORK, tiny_model.params, jnp.asarray(pair.image_r), jnp.asarray(pair.image_s))
+    depth_r, depth_s = jax.jit(network_depths)(
+        inputs, jnp.asarray(T, jnp.float32), jnp.asarray(pair.K, jnp.float32),
         jnp.asarray(pair.K, jnp.float32), jnp.asarray(wba_r), jnp.asarray(wba_s))
     arguments = (tiny_model, pair.image_r, pair.image_s, pair.K, pair.K, T)
     np.testing.assert_allclose(depth_r, predict_depth(*arguments, 3.0 * wba_r), rtol=1e-4)
@@ -46,11 +47,9 @@ def test_network_depths_are_those_of_predict_depth_in_the_unit_of_t(tiny_model):
     assert np.abs(np.asarray(depth_r) - np.asarray(depth_s)).max() > 1e-2  # two views, two depths
 
 
-def test_network_refinement_depth_needs_the_opencv_backend():
-    with pytest.raises(InputError, match="refinement_depth"):
-        PipelineConfig(refinement_depth="network", ransac_backend="jax")
-    with pytest.raises(InputError, match="refinement_depth"):
-        PipelineConfig(refinement_depth="stereo")
+def test_an_unknown_refinement_depth_is_refused():
+    with pytest.raises(InputError, match="refinement depth must be one of"):
+        RefinementConfig(depth="stereo")
 
 
 def test_pipeline_refinement_with_the_network_depth_downweights_confident_outliers():
@@ -66,8 +65,8 @@ def test_pipeline_refinement_with_the_network_depth_downweights_confident_outlie
                           pair.valid_s.astype(np.float32))
     errors = {}
     for rounds in (0, 3):
-        config = PipelineConfig(refinement_iterations=rounds, refinement_depth="network", use_backward_flow=False,
-                                rbf_sigma=1.0)
+        config = PipelineConfig(refinement=RefinementConfig(iterations=rounds, depth="network", rbf_sigma=1.0),
+                                use_backward_flow=False)
         result = TwoViewSfM(config, flow_backend=lambda image_r, image_s: flow).run(
             pair.image_r, pair.image_s, pair.K, pair.K)
         errors[rounds] = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
@@ -83,8 +82,8 @@ def test_network_depths_gradient_matches_finite_differences(tiny_model, x64):
     wba_r, wba_s = jnp.asarray(pair.depth_r, jnp.float64), jnp.asarray(pair.depth_s, jnp.float64)
 
     def loss(scale):
-        inputs = DepthNetworkInputs(jax.tree.map(lambda p: scale * p, params64), *images)
-        depth_r, depth_s = network_depths(TINY_NETWORK, inputs, T, K, K, wba_r, wba_s)
+        inputs = DepthNetworkInputs(TINY_NETWORK, jax.tree.map(lambda p: scale * p, params64), *images)
+        depth_r, depth_s = network_depths(inputs, T, K, K, wba_r, wba_s)
         return jnp.mean(jnp.log(depth_r)) + jnp.mean(jnp.log(depth_s)) ** 2
 
     step = 1e-5

@@ -1,59 +1,113 @@
-"""Command-line options shared by every sub-command that runs the pipeline (run, demo, eval)."""
+"""Command-line options of the pipeline (run, demo, eval), derived from :class:`PipelineConfig`.
+
+Each option names a field of the configuration tree by its dotted path
+(:func:`dtvsfm_jax.pipeline.config.replace_fields`); its type and default are read from
+the default configuration, so the command line cannot drift from the config. Two options
+are not plain fields: ``--ransac-backend`` chooses the *type* of ``config.ransac``
+(:class:`HostRansacConfig` for "opencv", :data:`JAX_RANSAC` for "jax"), and an option whose
+field exists in one backend's config only (``--ransac-method``) is refused with the other.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import sys
+from typing import Any
 
-from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
-from dtvsfm_jax.pipeline.config import ESTIMATOR_METHODS, PipelineConfig
-from dtvsfm_jax.pipeline.refinement_depth import REFINEMENT_DEPTHS
+from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.pipeline.config import (DEPTH_SOURCES, DEPTH_STARTS, FLOW_BACKENDS, JAX_RANSAC, REFINEMENT_DEPTHS,
+                                        PipelineConfig, replace_fields)
+from dtvsfm_jax.pose.estimator_config import ESTIMATOR_METHODS
+
+#: The RANSAC backends by name, and the default ``config.ransac`` of each.
+RANSAC_BACKENDS = {"opencv": PipelineConfig().ransac, "jax": JAX_RANSAC}
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineOption:
+    """One command-line option: its flag, the config field it sets per RANSAC backend, its help.
+
+    ``paths`` maps a backend name to the field's dotted path, or a single path shared by
+    both; ``value`` is what a bare flag (no argument) stores, None for an option with an
+    argument.
+    """
+
+    flag: str
+    paths: str | dict[str, str]
+    help: str
+    choices: tuple[str, ...] | None = None
+    value: Any = None
+
+    def path(self, backend: str) -> str | None:
+        return self.paths if isinstance(self.paths, str) else self.paths.get(backend)
+
+    @property
+    def dest(self) -> str:
+        return self.flag.lstrip("-").replace("-", "_")
+
+
+PIPELINE_OPTIONS = (
+    PipelineOption("--flow-backend", "flow_backend", "flow source", FLOW_BACKENDS),
+    PipelineOption("--depth-source", "depth_source",
+                   "depth of the outputs: the bundle adjustment's or the depth network's", DEPTH_SOURCES),
+    PipelineOption("--ransac-method", {"opencv": "ransac.estimator.method"},
+                   "estimator of the opencv RANSAC backend; poselib needs the optional package", ESTIMATOR_METHODS),
+    PipelineOption("--ransac-polish-iterations", {"opencv": "ransac.polish_iterations", "jax": "ransac.pose_iterations"},
+                   "Levenberg-Marquardt iterations polishing the RANSAC pose on the MSAC cost; 0 keeps the "
+                   "estimator's pose, as in the paper"),
+    PipelineOption("--gamma", "mask.gamma", "confidence threshold"),
+    PipelineOption("--wba-iterations", "wba.solver.max_iterations", "iterations of each bundle adjustment"),
+    PipelineOption("--wba-depth-start", "wba_depth_start",
+                   "depths of the first bundle adjustment: both starts (lower cost wins), triangulated at the "
+                   "RANSAC pose, or ones as in the paper", DEPTH_STARTS),
+    PipelineOption("--refinement-iterations", "refinement.iterations", "induced-flow refinement rounds"),
+    PipelineOption("--refinement-depth", "refinement.depth",
+                   "depth of the refinement's induced flow: the previous WBA's, or the depth network's at the "
+                   "previous pose, as in the paper", REFINEMENT_DEPTHS),
+    PipelineOption("--rbf-sigma", "refinement.rbf_sigma", "RBF width in pixels"),
+    PipelineOption("--forward-only", "use_backward_flow", "use only the reference-to-source flow", value=False),
+    PipelineOption("--ransac-seed", "seed", "seed of the RANSAC sampling"),
+)
+
+
+def _field_value(config: Any, path: str) -> Any:
+    return functools.reduce(getattr, path.split("."), config)
 
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the pipeline's knobs; defaults are :class:`PipelineConfig`'s."""
-    defaults = PipelineConfig()
+    """Add :data:`PIPELINE_OPTIONS` and ``--ransac-backend``; defaults are :class:`PipelineConfig`'s."""
     group = parser.add_argument_group("pipeline")
-    group.add_argument("--flow-backend", default=defaults.flow_backend, choices=["classical", "learned"],
-                       help="flow source (default: %(default)s)")
-    group.add_argument("--depth-source", default=defaults.depth_source, choices=["wba", "network"],
-                       help="depth of the outputs: the bundle adjustment's or the depth network's "
-                            "(default: %(default)s)")
-    group.add_argument("--ransac-backend", default=defaults.ransac_backend, choices=["opencv", "jax"],
-                       help="essential-matrix RANSAC implementation (default: %(default)s)")
-    group.add_argument("--ransac-method", default=defaults.ransac_method, choices=list(ESTIMATOR_METHODS),
-                       help="estimator of the opencv RANSAC backend; poselib needs the optional package "
-                            "(default: %(default)s)")
-    group.add_argument("--ransac-polish-iterations", type=int, default=defaults.ransac_polish_iterations,
-                       help="Levenberg-Marquardt iterations polishing the opencv backend's pose on the MSAC cost; "
-                            "0 keeps the estimator's pose, as in the paper (default: %(default)s)")
-    group.add_argument("--gamma", type=float, default=defaults.gamma, help="confidence threshold (default: %(default)s)")
-    group.add_argument("--wba-iterations", type=int, default=defaults.wba_iterations,
-                       help="iterations of each bundle adjustment (default: %(default)s)")
-    group.add_argument("--wba-depth-start", default=defaults.wba_depth_start, choices=list(DEPTH_STARTS),
-                       help="depths of the first bundle adjustment: both starts (lower cost wins), triangulated "
-                            "at the RANSAC pose, or ones as in the paper (default: %(default)s)")
-    group.add_argument("--refinement-iterations", type=int, default=defaults.refinement_iterations,
-                       help="induced-flow refinement rounds (default: %(default)s)")
-    group.add_argument("--refinement-depth", default=defaults.refinement_depth, choices=list(REFINEMENT_DEPTHS),
-                       help="depth of the refinement's induced flow: the previous WBA's, or the depth network's at "
-                            "the previous pose, as in the paper (default: %(default)s)")
-    group.add_argument("--rbf-sigma", type=float, default=defaults.rbf_sigma,
-                       help="RBF width in pixels (default: %(default)s)")
-    group.add_argument("--forward-only", action="store_true", help="use only the reference-to-source flow")
-    group.add_argument("--ransac-seed", type=int, default=defaults.seed,
-                       help="seed of the RANSAC sampling (default: %(default)s)")
+    group.add_argument("--ransac-backend", default="opencv", choices=list(RANSAC_BACKENDS),
+                       help="RANSAC implementation: OpenCV / poselib on the host, or the JAX RANSAC of the batched "
+                            "path (default: %(default)s)")
+    for option in PIPELINE_OPTIONS:
+        if option.value is not None:
+            group.add_argument(option.flag, dest=option.dest, action="store_const", const=option.value,
+                               default=None, help=option.help)
+            continue
+        backend = "opencv" if option.path("opencv") is not None else "jax"
+        default = _field_value(PipelineConfig(ransac=RANSAC_BACKENDS[backend]), option.path(backend))
+        group.add_argument(option.flag, dest=option.dest, type=type(default), default=None,
+                           choices=list(option.choices) if option.choices else None,
+                           help=f"{option.help} (default: {default})")
 
 
 def config_from_args(args: argparse.Namespace) -> PipelineConfig:
-    """The :class:`PipelineConfig` the parsed options describe."""
-    return PipelineConfig(flow_backend=args.flow_backend, depth_source=args.depth_source,
-                          ransac_backend=args.ransac_backend, ransac_method=args.ransac_method,
-                          ransac_polish_iterations=args.ransac_polish_iterations, gamma=args.gamma,
-                          wba_iterations=args.wba_iterations, wba_depth_start=args.wba_depth_start,
-                          refinement_iterations=args.refinement_iterations,
-                          refinement_depth=args.refinement_depth, rbf_sigma=args.rbf_sigma,
-                          use_backward_flow=not args.forward_only, seed=args.ransac_seed)
+    """The :class:`PipelineConfig` the parsed options describe; InputError for an option of the other backend."""
+    backend = args.ransac_backend
+    changes = {}
+    for option in PIPELINE_OPTIONS:
+        value = getattr(args, option.dest)
+        if value is None:
+            continue
+        path = option.path(backend)
+        if path is None:
+            raise InputError(f"{option.flag} applies to the {' and '.join(option.paths)} RANSAC backend, "
+                             f"not to --ransac-backend {backend}")
+        changes[path] = value
+    return replace_fields(PipelineConfig(ransac=RANSAC_BACKENDS[backend]), changes)
 
 
 def print_stage(name: str) -> None:

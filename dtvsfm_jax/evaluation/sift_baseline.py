@@ -23,7 +23,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-from dtvsfm_jax.pose.host_estimator import EssentialEstimatorConfig, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
 
 #: Keypoints kept per image and ratio-test threshold of the published baseline.
 SIFT_FEATURES = 4096

@@ -1,7 +1,8 @@
 """Batched, multi-device pose estimation: :func:`estimate_poses`.
 
-The post-flow pipeline of one pair (:func:`.post_flow.estimate_pose_from_flow`) is
-vmapped over the batch axis and jit-compiled once. The batch is laid out over a
+The post-flow pipeline of one pair with the JAX RANSAC backend
+(:func:`.post_flow.estimate_pose_from_flow`, without sparse matches and with the WBA
+depth in the refinement rounds) is vmapped over the batch axis and jit-compiled once. The batch is laid out over a
 one-dimensional device :class:`jax.sharding.Mesh` named ``"batch"``: each device receives
 its contiguous share of the pairs, runs the compiled vmapped pipeline on it (the calls are
 dispatched asynchronously, so the devices work concurrently), and the per-device results
@@ -26,8 +27,9 @@ of the device count by repeating the last pair; the padding is dropped from the 
 (which is then gathered on the first device; on several hosts the batch must be a
 multiple of the device count).
 
-Keys: pair ``b`` uses ``jax.random.fold_in(key, b)``; the per-pair pipeline with
-``ransac_backend="jax"`` uses ``fold_in(key(seed), 0)``, so a batch of one reproduces it.
+Keys: pair ``b`` uses ``jax.random.fold_in(key, b)``; the per-pair pipeline with the
+JAX backend uses ``fold_in(key(seed), 0)``, so a batch of one reproduces it (for a flow
+backend without sparse matches, or with ``use_sparse_matches`` off).
 """
 
 from __future__ import annotations
@@ -41,8 +43,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.pipeline.config import PipelineConfig
+from dtvsfm_jax.pipeline.config import JAX_RANSAC, PipelineConfig
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, padded_sparse_matches
 from dtvsfm_jax.pipeline.post_flow import PoseEstimate, estimate_pose_from_flow
+from dtvsfm_jax.pose.ransac import RansacConfig
 from solvers.compilation import jit as solver_jit
 
 
@@ -59,12 +63,21 @@ def pair_keys(key: jnp.ndarray, batch: int) -> jnp.ndarray:
 @partial(solver_jit, static_argnames="config")
 def _estimate_batch(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s, keys, config):
     """The vmapped per-pair pipeline on one device's share of the batch."""
-    return jax.vmap(partial(estimate_pose_from_flow, config=config))(
-        flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s, keys)
+    no_sparse = padded_sparse_matches(None)
+
+    def one_pair(flow_r2s, flow_s2r, confidence_r, confidence_s, K_r, K_s, key):
+        return estimate_pose_from_flow(DenseFlow(flow_r2s, flow_s2r, confidence_r, confidence_s), K_r, K_s,
+                                       no_sparse, key, config=config)
+
+    return jax.vmap(one_pair)(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s, keys)
+
+
+#: The batched path's default configuration: the JAX RANSAC backend.
+BATCHED_CONFIG = PipelineConfig(ransac=JAX_RANSAC)
 
 
 def estimate_poses(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s, key=None,
-                   config: PipelineConfig = PipelineConfig(), mesh: Mesh | None = None) -> PoseEstimate:
+                   config: PipelineConfig = BATCHED_CONFIG, mesh: Mesh | None = None) -> PoseEstimate:
     """Pose and depth of a batch of pairs, spread over the devices of ``mesh``.
 
     Args:
@@ -72,13 +85,20 @@ def estimate_poses(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s,
       confidences_r, confidences_s: ``(B, H, W)`` in ``[0, 1]``.
       K_r, K_s: ``(B, 3, 3)`` intrinsics (or ``(3, 3)``, shared by the batch).
       key: a JAX key; default ``jax.random.key(config.seed)``.
-      config: the pipeline configuration (static).
+      config: the pipeline configuration (static); its ``ransac`` must be a
+        :class:`~dtvsfm_jax.pose.ransac.RansacConfig` and its refinement depth "wba" (the
+        batch brings no images for the depth network).
       mesh: a one-axis mesh named ``"batch"``; default :func:`batch_mesh` over all devices.
 
     Returns:
       :class:`~dtvsfm_jax.pipeline.post_flow.PoseEstimate` with a leading batch axis,
       sharded over ``mesh`` (gathered on one device when the batch had to be padded).
     """
+    if not isinstance(config.ransac, RansacConfig):
+        raise InputError("the batched path runs the JAX RANSAC: config.ransac must be a RansacConfig "
+                         "(e.g. dtvsfm_jax.pipeline.config.JAX_RANSAC)")
+    if config.refinement.depth != "wba":
+        raise InputError("the batched path has no images for the depth network: refinement depth must be 'wba'")
     flows_r2s = np.asarray(flows_r2s, np.float32)
     if flows_r2s.ndim != 4 or flows_r2s.shape[-1] != 2:
         raise InputError(f"flows_r2s must be (B, H, W, 2), got {flows_r2s.shape}")

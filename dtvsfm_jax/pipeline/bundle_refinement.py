@@ -33,8 +33,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.depth.network import DepthNetConfig
 from dtvsfm_jax.geometry import bilinear_sample, pixel_grid, triangulate_depth
+from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
 from dtvsfm_jax.wba import WBAConfig, solve_wba
@@ -42,12 +42,27 @@ from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
 
+class ExtraSites(NamedTuple):
+    """Sites besides the pixel grid (sparse matches): ``pixels (M, 2)``, ``targets (M, 2)``, ``weights (M,)``."""
+
+    pixels: jnp.ndarray
+    targets: jnp.ndarray
+    weights: jnp.ndarray
+
+
+class DirectionSites(NamedTuple):
+    """The evidence of one direction: the flow ``(H, W, 2)``, its weights ``w = m c`` ``(H, W)``, extra sites."""
+
+    flow: jnp.ndarray
+    weight: jnp.ndarray
+    extra: ExtraSites
+
+
 class RefinementHistory(NamedTuple):
-    """Per round (``N + 1`` entries): the pose, the final cost, converged, solver status."""
+    """Per round (``N + 1`` entries): the pose, the final cost, the solver status."""
 
     T: jnp.ndarray
     cost: jnp.ndarray
-    converged: jnp.ndarray
     status: jnp.ndarray
 
 
@@ -61,15 +76,14 @@ class RefinedGeometry(NamedTuple):
     history: RefinementHistory
 
 
-def _sites(flow, weight, extra_pixels, extra_targets, extra_weights):
-    height, width = weight.shape
-    pixels = pixel_grid(height, width, flow.dtype).reshape(-1, 2)
-    return (jnp.concatenate([pixels, extra_pixels]), jnp.concatenate([pixels + flow.reshape(-1, 2), extra_targets]),
-            jnp.concatenate([weight.reshape(-1), extra_weights]))
-
-
-#: Starts of the first bundle adjustment's depths.
-DEPTH_STARTS = ("both", "triangulated", "ones")
+def _flat_sites(direction: DirectionSites):
+    """``(pixels (N, 2), targets (N, 2), weights (N,))``: the pixel grid, then the extra sites."""
+    height, width = direction.weight.shape
+    pixels = pixel_grid(height, width, direction.flow.dtype).reshape(-1, 2)
+    extra = direction.extra
+    return (jnp.concatenate([pixels, extra.pixels]),
+            jnp.concatenate([pixels + direction.flow.reshape(-1, 2), extra.targets]),
+            jnp.concatenate([direction.weight.reshape(-1), extra.weights]))
 
 
 def _start_depths(depth_start, T_unit, K_r, K_s, sites_r, sites_s):
@@ -80,54 +94,51 @@ def _start_depths(depth_start, T_unit, K_r, K_s, sites_r, sites_s):
             triangulate_depth(se3_inverse(T_unit), K_s, K_r, sites_s[0], sites_s[1]))
 
 
-@partial(solver_jit,
-         static_argnames=("refinement_iterations", "rbf_sigma", "flow_mix", "wba_config", "depth_start",
-                          "depth_network_config"))
-def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, extra_r, extra_s,
-                             refinement_iterations: int, rbf_sigma: float, flow_mix: float,
-                             wba_config: WBAConfig, depth_start: str = "both",
-                             depth_network: DepthNetworkInputs | None = None,
-                             depth_network_config: DepthNetConfig | None = None) -> RefinedGeometry:
-    """WBA, then ``refinement_iterations`` rounds of induced-flow refinement and WBA.
+def _lower_cost(first, second):
+    """The one of two round-0 ``(solution, record, observed)`` whose final cost is lower (finite first)."""
+    cost = lambda solution: jnp.where(jnp.isfinite(solution.cost), solution.cost, jnp.inf)  # noqa: E731
+    use_second = cost(second[0]) < cost(first[0])
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(use_second, b, a), first, second)
+
+
+@partial(solver_jit, static_argnames=("refinement", "wba", "depth_start"))
+def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backward: DirectionSites, K_r: jax.Array,
+                             K_s: jax.Array, refinement: RefinementConfig, wba: WBAConfig, depth_start: str = "both",
+                             depth_network: DepthNetworkInputs | None = None) -> RefinedGeometry:
+    """WBA, then ``refinement.iterations`` rounds of induced-flow refinement and WBA.
 
     Args:
       T_init: ``(4, 4)`` initial pose (RANSAC).
-      flow_r2s, flow_s2r: ``(H, W, 2)`` predicted flows.
-      weight_r, weight_s: ``(H, W)`` initial weights ``m * c``.
-      extra_r, extra_s: ``(pixels (M, 2), targets (M, 2), weights (M,))`` extra sites of
-        each direction (``M`` may be 0).
+      forward, backward: the reference-to-source and source-to-reference evidence; the
+        extra sites' count ``M`` may be 0.
+      K_r, K_s: ``(3, 3)`` intrinsics.
+      refinement: rounds, referee depth, RBF width and flow mix.
+      wba: the bundle adjustment of every round.
       depth_start: "both", "triangulated" or "ones" (module docstring).
-      depth_network, depth_network_config: the depth network's parameters and images,
-        and its (static) configuration: the refinement rounds then take their induced
-        flow from the network's depth instead of the WBA's; both or neither.
+      depth_network: the depth network and the two images; needed (and used) when
+        ``refinement.depth`` is "network".
     """
     if depth_start not in DEPTH_STARTS:
         raise ValueError(f"depth_start must be one of {DEPTH_STARTS}, got {depth_start!r}")
-    if (depth_network is None) != (depth_network_config is None):
-        raise ValueError("depth_network and depth_network_config go together: pass both or neither")
-    height, width = weight_r.shape
+    if (refinement.depth == "network") != (depth_network is not None):
+        raise ValueError("depth_network is needed exactly when refinement.depth is 'network'")
+    height, width = forward.weight.shape
     n_dense = height * width
-    dtype = flow_r2s.dtype
-    T_init = T_init.astype(dtype)
+    T_init = T_init.astype(forward.flow.dtype)
 
     def solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s):
-        solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba_config)
-        record = RefinementHistory(solution.T, solution.cost_history[-1], solution.converged, solution.status)
+        solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba)
+        record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
         observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
         return solution, record, observed
 
     # Round 0: the predicted flow and weights, from one start or from both (lower final cost wins).
-    sites_r, sites_s = _sites(flow_r2s, weight_r, *extra_r), _sites(flow_s2r, weight_s, *extra_s)
-    T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(dtype).tiny))
+    sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
+    T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
     starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
     rounds = [solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s))
               for start in starts]
-    first, record0, observed0 = rounds[0]
-    if len(rounds) == 2:
-        cost = lambda solution: jnp.where(jnp.isfinite(solution.cost), solution.cost, jnp.inf)  # noqa: E731
-        use_second = cost(rounds[1][0]) < cost(first)
-        first, record0 = jax.tree_util.tree_map(lambda a, b: jnp.where(use_second, b, a), (first, record0),
-                                                (rounds[1][0], rounds[1][1]))
+    first, record0, observed0 = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
 
     def referee_depths(T, site_depth_r, site_depth_s):
         """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
@@ -137,9 +148,9 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
         def observed_wba_depth(site_depth, weight):  # the network's optional WBA input; 0 = unknown
             return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0)
 
-        depth_r, depth_s = network_depths(depth_network_config, depth_network, T, K_r, K_s,
-                                          observed_wba_depth(site_depth_r, weight_r),
-                                          observed_wba_depth(site_depth_s, weight_s))
+        depth_r, depth_s = network_depths(depth_network, T, K_r, K_s,
+                                          observed_wba_depth(site_depth_r, forward.weight),
+                                          observed_wba_depth(site_depth_s, backward.weight))
 
         def at_sites(depth, sites):
             extra_depth, inside = bilinear_sample(depth, sites[0][n_dense:])
@@ -150,14 +161,14 @@ def bundle_adjust_and_refine(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r
     def one_round(carry, _):
         T, site_depth_r, site_depth_s = carry
         referee_r, referee_s = referee_depths(T, site_depth_r, site_depth_s)
-        refined_r = (sites_r[0], *refine_sites(T, K_r, K_s, *sites_r, referee_r, (height, width), rbf_sigma, flow_mix))
-        refined_s = (sites_s[0], *refine_sites(se3_inverse(T), K_s, K_r, *sites_s, referee_s, (height, width),
-                                               rbf_sigma, flow_mix))
+        refine = partial(refine_sites, to_size=(height, width), sigma=refinement.rbf_sigma, alpha=refinement.flow_mix)
+        refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
+        refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s)
         return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
 
     (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(
-        one_round, (first.T, first.depth_r, first.depth_s), None, length=refinement_iterations)
+        one_round, (first.T, first.depth_r, first.depth_s), None, length=refinement.iterations)
     history = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), record0, history)
     parallax = jnp.concatenate([first.parallax_ok[None], parallax])
     observed_r = jnp.concatenate([observed0[0][None], observed_r])

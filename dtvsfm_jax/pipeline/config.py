@@ -1,144 +1,228 @@
-"""Every knob of the two-view pipeline, in one frozen dataclass.
+"""The configuration of the two-view pipeline: one frozen tree of frozen dataclasses.
 
-Defaults follow the paper where it states them: confidence threshold ``gamma = 0.1``;
-RANSAC on the essential matrix with a 1.0 px threshold and confidence 0.99; a 4x4 grid of
-cells from which confident correspondences are drawn (a confidence quantile per cell, so
-that the RANSAC sample covers the image instead of one textured corner); a bundle
-adjustment of ``wba_iterations`` Levenberg-Marquardt steps; ``refinement_iterations``
-rounds of induced-flow refinement with an RBF kernel of width ``rbf_sigma`` pixels.
-Where the paper gives no number (quantile, samples per cell, sigma), the default is the
-project's and is marked so below.
+``PipelineConfig`` holds a configuration per stage::
+
+    PipelineConfig
+      ransac       HostRansacConfig (OpenCV / poselib on the host, then the MSAC polish)
+                   or RansacConfig (the JAX RANSAC of :mod:`dtvsfm_jax.pose.ransac`)
+      sampling     SampleConfig      the grid sample of correspondences RANSAC runs on
+      mask         MaskConfig        m = [c >= gamma and epipolar inlier]
+      wba          WBAConfig         the bundle adjustment (its solver and adjoint)
+      refinement   RefinementConfig  the induced-flow refinement rounds
+
+and the choices that span stages (flow backend, depth source, directions, sparse matches,
+the start of the first bundle adjustment's depths, the failure threshold, the seed). The
+RANSAC backend is the *type* of ``ransac``; every other field means the same on both.
+
+Defaults follow the paper where it states them: ``gamma = 0.1``; RANSAC on the essential
+matrix with a 1 px threshold and confidence 0.99; 4 refinement rounds, flow mixed half and
+half. Where the paper gives no number the default is the project's, and its docstring
+says why. ``replace_fields(config, {"mask.gamma": 0.2, ...})`` changes fields by dotted
+path (the command line's options are such paths, :mod:`dtvsfm_jax.cli.pipeline_options`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+from typing import Any, Mapping
 
 from dtvsfm_jax.errors import InputError
-from dtvsfm_jax.pose.host_estimator import OPENCV_METHODS
-from dtvsfm_jax.pipeline.bundle_refinement import DEPTH_STARTS
-from dtvsfm_jax.pipeline.correspondences import MASK_MODES
-from dtvsfm_jax.pipeline.refinement_depth import REFINEMENT_DEPTHS
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.ransac import RansacConfig
+from dtvsfm_jax.wba import WBAConfig
 
-#: Estimators of the host ("opencv") RANSAC backend.
-ESTIMATOR_METHODS = (*OPENCV_METHODS, "poselib")
+#: The masks of the paper's ablation (its Table V): which pixels enter the bundle adjustment.
+MASK_MODES = ("confidence_and_ransac", "confidence", "ransac")
+#: Starts of the first bundle adjustment's depths (:mod:`.bundle_refinement`).
+DEPTH_STARTS = ("both", "triangulated", "ones")
+#: Sources of the refinement rounds' depth (:mod:`.refinement_depth`).
+REFINEMENT_DEPTHS = ("wba", "network")
+#: Depth maps a run can return.
+DEPTH_SOURCES = ("wba", "network")
+#: Flow backends by name (:func:`dtvsfm_jax.flow.base.make_flow_backend`).
+FLOW_BACKENDS = ("classical", "learned")
+
+
+def _check(checks) -> None:
+    for ok, message in checks:
+        if not ok:
+            raise InputError(message)
 
 
 @dataclasses.dataclass(frozen=True)
-class PipelineConfig:
-    """Configuration of :class:`dtvsfm_jax.pipeline.TwoViewSfM`.
+class HostRansacConfig:
+    """The host RANSAC backend: an OpenCV / poselib estimate, then the MSAC polish.
 
     Attributes:
-      flow_backend: name for :func:`dtvsfm_jax.flow.base.make_flow_backend`.
-      ransac_backend: "opencv" (``cv2.findEssentialMat`` on the host, with its USAC
-        fallback) or "jax" (:mod:`dtvsfm_jax.pose.ransac`, the same code path as the batched
-        :func:`dtvsfm_jax.pipeline.batched.estimate_poses`).
-      ransac_method: estimator of the "opencv" backend: a key of
-        :data:`dtvsfm_jax.pose.host_estimator.OPENCV_METHODS` ("ransac", the paper's, with
-        its USAC_MAGSAC fallback; "usac_magsac", ...) or "poselib" (poselib's LO-RANSAC,
-        the optional extra ``pip install -e ".[poselib]"``).
-      ransac_hypotheses: hypotheses of the JAX RANSAC (static: it fixes shapes).
-      ransac_plane_hypotheses: homographies of the JAX RANSAC's plane-and-parallax
-        hypotheses (:mod:`dtvsfm_jax.pose.plane_parallax`; 0, the default, turns them off;
-        128 for scenes dominated by one plane, where the 8-point solver is degenerate).
-      ransac_polish_iterations: Levenberg-Marquardt iterations that polish the "opencv"
-        backend's pose on the MSAC cost of its correspondences
-        (:func:`dtvsfm_jax.pose.polish.polish_relative_pose`) before the mask
-        and the WBA use it; 0 keeps the estimator's pose (the paper's). Project default:
-        OpenCV's RANSAC stops after a few hypotheses at high inlier ratios and keeps the
-        best minimal-sample pose, so which pose a pair gets turns on the sample drawn.
-        The JAX backend always polishes.
-      depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight observed
-        it) or "network" (the pose-conditioned depth network of :mod:`dtvsfm_jax.depth`,
-        fed the final pose; dense). ``refinement_depth`` chooses the refinement's depth.
-      gamma: confidence threshold of the mask ``m = [c >= gamma and RANSAC inlier]``.
-      mask_mode: "confidence_and_ransac" (the paper's mask), or one condition alone,
-        "confidence" or "ransac" (the ablation's variants).
-      ransac_threshold_px: inlier threshold of the essential-matrix RANSAC (Sampson, px).
-      ransac_confidence: RANSAC success probability.
-      grid_cells: ``(rows, cols)`` of the local grid the RANSAC sample is drawn from.
-      cell_quantile: per cell, only pixels with confidence at least this quantile of the
-        cell's confident pixels are sampled (project default).
-      samples_per_cell: at most this many correspondences per cell (project default).
-      min_correspondences: fewer confident correspondences than this is a failure.
-      use_backward_flow: also use the source-to-reference flow in RANSAC and the WBA.
-      use_sparse_matches: add the flow backend's sparse matches as extra WBA sites.
-      wba_iterations: Levenberg-Marquardt iterations of each bundle adjustment.
-      wba_depth_start: depths of the first bundle adjustment: "both" (project default:
-        run it from "triangulated" and from "ones" and keep the lower final cost),
-        "triangulated" (every site triangulated at the RANSAC pose) or "ones" (the
-        paper's start); see :mod:`dtvsfm_jax.pipeline.bundle_refinement`.
-      refinement_iterations: rounds of induced-flow refinement after the first WBA.
-      refinement_depth: the depth each refinement round computes the induced flow from:
-        "wba" (project default: the previous round's WBA depth) or "network" (the
-        paper's: the shipped depth network at the previous round's pose); see
-        :mod:`dtvsfm_jax.pipeline.refinement_depth`. "network" needs the "opencv"
-        RANSAC backend.
+      estimator: the estimator (:class:`~dtvsfm_jax.pose.estimator_config.EssentialEstimatorConfig`:
+        method, threshold, confidence; "ransac", the paper's, with its USAC_MAGSAC fallback).
+      polish_iterations: Levenberg-Marquardt iterations that polish the estimate on the
+        MSAC cost of its correspondences (:func:`dtvsfm_jax.pose.polish.polish_relative_pose`)
+        before the mask and the WBA use it; 0 keeps the estimator's pose (the paper's).
+        Project default: OpenCV's RANSAC stops after a few hypotheses at high inlier
+        ratios and keeps the best minimal-sample pose, so which pose a pair gets turns on
+        the sample drawn.
+    """
+
+    estimator: EssentialEstimatorConfig = EssentialEstimatorConfig()
+    polish_iterations: int = 30
+
+    def __post_init__(self):
+        _check([(self.polish_iterations >= 0, "ransac polish_iterations must be non-negative")])
+
+    @property
+    def threshold_px(self) -> float:
+        """The inlier threshold (Sampson distance, px), which the mask uses too."""
+        return self.estimator.threshold_px
+
+
+#: The JAX RANSAC backend as the pipeline runs it: 1024 hypotheses (project default; the
+#: estimator's own default of 4096 is for the 50%-outlier scenes of
+#: ``benchmarks/ransac_compare.py``, confident flow has far fewer) and the 30-iteration
+#: polish of the host backend's default.
+JAX_RANSAC = RansacConfig(num_hypotheses=1024, pose_iterations=30)
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleConfig:
+    """The grid sample of confident correspondences that RANSAC runs on.
+
+    In each cell of a ``grid_cells = (rows, cols)`` grid, among the pixels with
+    ``c >= gamma`` whose target lies inside the other image, those at or above the
+    cell's ``cell_quantile`` of confidence are kept and at most ``samples_per_cell`` of
+    them drawn at random (:mod:`.correspondences`). Project defaults: the grid spreads the
+    sample over the image, the quantile keeps each cell's better half.
+    """
+
+    grid_cells: tuple[int, int] = (4, 4)
+    cell_quantile: float = 0.5
+    samples_per_cell: int = 256
+
+    def __post_init__(self):
+        _check([(len(self.grid_cells) == 2 and min(self.grid_cells) >= 1, "grid_cells must be two positive counts"),
+                (0.0 <= self.cell_quantile < 1.0, "cell_quantile must lie in [0, 1)"),
+                (self.samples_per_cell >= 1, "samples_per_cell must be at least 1")])
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskConfig:
+    """The mask ``m`` of the pixels that enter the bundle adjustment with weight ``w = m c``.
+
+    ``gamma`` is the confidence threshold (also that of the RANSAC sample); ``mode`` is
+    "confidence_and_ransac" (the paper's ``m = [c >= gamma and RANSAC inlier]``), or one
+    condition alone, "confidence" or "ransac" (the ablation's variants).
+    """
+
+    gamma: float = 0.1
+    mode: str = "confidence_and_ransac"
+
+    def __post_init__(self):
+        _check([(0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),
+                (self.mode in MASK_MODES, f"mask mode must be one of {MASK_MODES}, got {self.mode!r}")])
+
+
+@dataclasses.dataclass(frozen=True)
+class RefinementConfig:
+    """The induced-flow refinement rounds after the first bundle adjustment (:mod:`.refinement`).
+
+    Attributes:
+      iterations: rounds of "induced flow -> re-weight and mix -> WBA".
+      depth: the depth each round computes the induced flow from: "wba" (project
+        default: the previous round's WBA depth) or "network" (the paper's: the shipped
+        depth network at the previous round's pose; :mod:`.refinement_depth`).
       rbf_sigma: width (px) of the RBF re-weighting ``exp(-|y - y_ind|^2 / (2 sigma^2))``
         (project default: on 50 held-out synthetic tuning pairs, 4 rounds of the WBA-depth
         refinement lower the mean errors more at 1 px than at 2 or 3, and on the ScanNet
         sample 0.5 to 2 px give the same AUC@20).
       flow_mix: weight of the induced flow when mixing it into the flow (0.5: half and half).
+    """
+
+    iterations: int = 4
+    depth: str = "wba"
+    rbf_sigma: float = 1.0
+    flow_mix: float = 0.5
+
+    def __post_init__(self):
+        _check([(self.iterations >= 0, "refinement iterations must be non-negative"),
+                (self.depth in REFINEMENT_DEPTHS,
+                 f"refinement depth must be one of {REFINEMENT_DEPTHS}, got {self.depth!r}"),
+                (self.rbf_sigma > 0, "rbf_sigma must be positive"),
+                (0.0 <= self.flow_mix <= 1.0, "flow_mix must lie in [0, 1]")])
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Configuration of :class:`dtvsfm_jax.pipeline.TwoViewSfM` (see the module docstring).
+
+    Attributes:
+      flow_backend: one of :data:`FLOW_BACKENDS`.
+      ransac: :class:`HostRansacConfig` (the "opencv" backend) or
+        :class:`~dtvsfm_jax.pose.ransac.RansacConfig` (the "jax" backend, the batched
+        path's; :data:`JAX_RANSAC` is the pipeline's setting of it).
+      sampling, mask, wba, refinement: the stages' configurations.
+      wba_depth_start: depths of the first bundle adjustment: "both" (project default:
+        from "triangulated" and from "ones", the lower final cost wins), "triangulated"
+        (every site triangulated at the RANSAC pose) or "ones" (the paper's start).
+      depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight
+        observed it) or "network" (the pose-conditioned depth network fed the final pose;
+        dense).
+      use_backward_flow: also use the source-to-reference flow in RANSAC and the WBA.
+      use_sparse_matches: add the flow backend's sparse matches to the RANSAC sample and
+        as extra WBA sites.
+      min_correspondences: fewer confident correspondences (in the RANSAC sample, or
+        weighted pixels after the mask) than this is a failure.
       seed: seed of the RANSAC sampling, for reproducible runs.
     """
 
     flow_backend: str = "classical"
-    ransac_backend: str = "opencv"
-    ransac_method: str = "ransac"
-    ransac_hypotheses: int = 1024
-    ransac_plane_hypotheses: int = 0
-    ransac_polish_iterations: int = 30
+    ransac: HostRansacConfig | RansacConfig = HostRansacConfig()
+    sampling: SampleConfig = SampleConfig()
+    mask: MaskConfig = MaskConfig()
+    wba: WBAConfig = WBAConfig()
+    wba_depth_start: str = "both"
+    refinement: RefinementConfig = RefinementConfig()
     depth_source: str = "wba"
-    gamma: float = 0.1
-    mask_mode: str = "confidence_and_ransac"
-    ransac_threshold_px: float = 1.0
-    ransac_confidence: float = 0.99
-    grid_cells: tuple[int, int] = (4, 4)
-    cell_quantile: float = 0.5
-    samples_per_cell: int = 256
-    min_correspondences: int = 30
     use_backward_flow: bool = True
     use_sparse_matches: bool = True
-    wba_iterations: int = 10
-    wba_depth_start: str = "both"
-    refinement_iterations: int = 4
-    refinement_depth: str = "wba"
-    rbf_sigma: float = 1.0
-    flow_mix: float = 0.5
+    min_correspondences: int = 30
     seed: int = 0
 
     def __post_init__(self):
-        checks = [
-            (self.ransac_backend in ("opencv", "jax"), "ransac_backend must be 'opencv' or 'jax'"),
-            (self.ransac_method in ESTIMATOR_METHODS,
-             f"ransac_method must be one of {ESTIMATOR_METHODS}, got {self.ransac_method!r}"),
-            (self.ransac_method != "poselib" or importlib.util.find_spec("poselib") is not None,
-             'ransac_method "poselib" needs the optional package poselib (pip install -e ".[poselib]")'),
-            (self.ransac_backend == "opencv" or self.ransac_method == "ransac",
-             "ransac_method chooses the estimator of the opencv backend; the jax backend has its own"),
-            (self.ransac_hypotheses >= 1, "ransac_hypotheses must be at least 1"),
-            (self.ransac_plane_hypotheses >= 0, "ransac_plane_hypotheses must be non-negative"),
-            (self.ransac_polish_iterations >= 0, "ransac_polish_iterations must be non-negative"),
-            (self.depth_source in ("wba", "network"), "depth_source must be 'wba' or 'network'"),
-            (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),
-            (self.mask_mode in MASK_MODES, f"mask_mode must be one of {MASK_MODES}"),
-            (self.ransac_threshold_px > 0, "ransac_threshold_px must be positive"),
-            (0.0 < self.ransac_confidence < 1.0, "ransac_confidence must lie in (0, 1)"),
-            (min(self.grid_cells) >= 1, "grid_cells must be positive"),
-            (0.0 <= self.cell_quantile < 1.0, "cell_quantile must lie in [0, 1)"),
-            (self.samples_per_cell >= 1, "samples_per_cell must be at least 1"),
+        _check([
+            (self.flow_backend in FLOW_BACKENDS,
+             f"flow_backend must be one of {FLOW_BACKENDS}, got {self.flow_backend!r}"),
+            (isinstance(self.ransac, (HostRansacConfig, RansacConfig)),
+             f"ransac must be a HostRansacConfig or a RansacConfig, got {type(self.ransac).__name__}"),
+            (self.wba_depth_start in DEPTH_STARTS,
+             f"wba_depth_start must be one of {DEPTH_STARTS}, got {self.wba_depth_start!r}"),
+            (self.depth_source in DEPTH_SOURCES,
+             f"depth_source must be one of {DEPTH_SOURCES}, got {self.depth_source!r}"),
             (self.min_correspondences >= 8, "min_correspondences must be at least 8"),
-            (self.wba_iterations >= 1, "wba_iterations must be at least 1"),
-            (self.wba_depth_start in DEPTH_STARTS, f"wba_depth_start must be one of {DEPTH_STARTS}"),
-            (self.refinement_iterations >= 0, "refinement_iterations must be non-negative"),
-            (self.refinement_depth in REFINEMENT_DEPTHS,
-             f"refinement_depth must be one of {REFINEMENT_DEPTHS}, got {self.refinement_depth!r}"),
-            (self.refinement_depth == "wba" or self.ransac_backend == "opencv",
-             'refinement_depth "network" needs ransac_backend "opencv"'),
-            (self.rbf_sigma > 0, "rbf_sigma must be positive"),
-            (0.0 <= self.flow_mix <= 1.0, "flow_mix must lie in [0, 1]"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise InputError(message)
+        ])
+
+    @property
+    def ransac_backend(self) -> str:
+        """"opencv" (the host backend, whatever its estimator) or "jax"."""
+        return "jax" if isinstance(self.ransac, RansacConfig) else "opencv"
+
+
+def replace_fields(config: Any, changes: Mapping[str, Any]) -> Any:
+    """``config`` with the fields at the dotted paths of ``changes`` replaced.
+
+    ``replace_fields(PipelineConfig(), {"mask.mode": "ransac", "refinement.iterations": 0})``;
+    every level is rebuilt with :func:`dataclasses.replace`, so every level's checks run.
+    InputError for a path that names no field.
+    """
+    nested: dict[str, dict[str, Any]] = {}
+    direct: dict[str, Any] = {}
+    for path, value in changes.items():
+        head, _, rest = path.partition(".")
+        if not any(field.name == head for field in dataclasses.fields(config)):
+            raise InputError(f"{type(config).__name__} has no field {head!r} (in {path!r})")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = value
+    for head, inner in nested.items():
+        direct[head] = replace_fields(direct.get(head, getattr(config, head)), inner)
+    return dataclasses.replace(config, **direct)

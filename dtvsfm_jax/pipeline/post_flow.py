@@ -1,18 +1,25 @@
-"""Everything after the flow, for one pair, as one pure JAX function.
+"""Everything after the initial pose, for one pair, as one pure JAX function: the one post-flow path.
 
-``estimate_pose_from_flow`` chains the stages of :class:`~dtvsfm_jax.pipeline.TwoViewSfM`
-with static shapes so that it can be jit-compiled, vmapped over a batch, sharded over
-devices and differentiated:
+Both RANSAC backends end here. The host backend (:func:`.initial_pose.host_initial_pose`)
+and the JAX backend (:func:`.initial_pose.jax_initial_pose`) only supply the initial pose
+and the RANSAC inlier flags of the sparse matches (an :class:`~.initial_pose.InitialPose`);
+:func:`refine_initial_pose` then runs, with static shapes (jit, vmap, sharding, grad):
 
-1. grid sample of confident correspondences (:func:`.correspondences.sample_grid_top_k`,
-   both directions unless ``use_backward_flow`` is off);
-2. RANSAC on the essential matrix in JAX (:func:`dtvsfm_jax.pose.ransac.estimate_essential_ransac`);
-3. the mask ``m = [c >= gamma and epipolar inlier]`` and the weights ``w = m c``;
-4. the WBA and its refinement rounds (:func:`.bundle_refinement.bundle_adjust_and_refine`).
+1. the mask ``m = [c >= gamma and epipolar inlier of the initial pose]`` of both views
+   (:mod:`.correspondences`) and the weights ``w = m c`` (zero backwards when
+   ``use_backward_flow`` is off);
+2. the sparse matches that are RANSAC inliers as extra WBA sites of both directions,
+   with their weights (zero when ``use_sparse_matches`` is off);
+3. the WBA from both depth starts and the refinement rounds
+   (:func:`.bundle_refinement.bundle_adjust_and_refine`).
 
-Sparse matches of a flow backend are not used here (their number varies per pair).
-A pair whose RANSAC fails, or which keeps fewer than ``min_correspondences`` weighted
-pixels, is reported by ``success = False`` with the identity pose and zero depth.
+:func:`estimate_pose_from_flow` is the JAX backend's whole post-flow pipeline (the
+initial pose, then this function) as one jit-compiled function, vmapped by the batched
+:func:`dtvsfm_jax.pipeline.batched.estimate_poses`. A pair fails (``success`` False, the
+identity pose and zero depth) when its RANSAC sample has fewer than
+``min_correspondences`` usable entries, the RANSAC fails, fewer than
+``min_correspondences`` pixels keep a positive weight, or the pose is not finite;
+:func:`failure_reason` says which, in words.
 """
 
 from __future__ import annotations
@@ -23,82 +30,115 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.pipeline.bundle_refinement import RefinementHistory, bundle_adjust_and_refine
+from dtvsfm_jax.pipeline.bundle_refinement import (DirectionSites, ExtraSites, RefinementHistory,
+                                                   bundle_adjust_and_refine)
 from dtvsfm_jax.pipeline.config import PipelineConfig
-from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers, sample_grid_top_k
-from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
-from dtvsfm_jax.wba import WBAConfig
+from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatches, jax_initial_pose
+from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
 
 class PoseEstimate(NamedTuple):
-    """Output of :func:`estimate_pose_from_flow` (batched under vmap).
+    """Output of :func:`refine_initial_pose` (batched under vmap).
 
-    ``T`` (4, 4) with ``||t|| = 1`` and depths ``(H, W)`` in that unit; ``T_ransac`` the
-    initial pose; ``mask_r``, ``mask_s`` the confident-inlier masks; ``num_inliers`` of
-    the RANSAC; ``history`` one entry per bundle adjustment; ``success`` False when no
-    pose could be estimated.
+    ``T`` (4, 4) with ``||t|| = 1`` and depths ``(H, W)`` in that unit (the identity and
+    zeros where ``success`` is False); ``T_ransac`` the initial pose; ``mask_r``,
+    ``mask_s`` the confident-inlier masks; ``num_correspondences`` the usable entries of
+    the RANSAC sample, ``num_inliers`` the RANSAC's inliers among them, ``num_weighted``
+    the pixels with a positive WBA weight; ``ransac_success`` the initial pose's own
+    verdict; ``history`` one entry per bundle adjustment.
     """
 
-    T: jnp.ndarray
-    depth_r: jnp.ndarray
-    depth_s: jnp.ndarray
-    T_ransac: jnp.ndarray
-    mask_r: jnp.ndarray
-    mask_s: jnp.ndarray
-    num_inliers: jnp.ndarray
-    parallax_ok: jnp.ndarray
-    success: jnp.ndarray
+    T: jax.Array
+    depth_r: jax.Array
+    depth_s: jax.Array
+    T_ransac: jax.Array
+    mask_r: jax.Array
+    mask_s: jax.Array
+    num_correspondences: jax.Array
+    num_inliers: jax.Array
+    num_weighted: jax.Array
+    parallax_ok: jax.Array
+    ransac_success: jax.Array
+    success: jax.Array
     history: RefinementHistory
 
 
-def ransac_config(config: PipelineConfig) -> RansacConfig:
-    """The JAX RANSAC settings a pipeline configuration implies."""
-    return RansacConfig(num_hypotheses=config.ransac_hypotheses, threshold_px=config.ransac_threshold_px,
-                        confidence=config.ransac_confidence, num_plane_hypotheses=config.ransac_plane_hypotheses)
+def confident_inlier_masks(flow: DenseFlow, T: jax.Array, K_r: jax.Array, K_s: jax.Array,
+                           config: PipelineConfig) -> tuple[jax.Array, jax.Array]:
+    """The masks ``m`` of both views ``(H, W)`` under the initial pose ``T`` (the backward one 0 if unused)."""
+    threshold = config.ransac.threshold_px
+    inliers_r = epipolar_inliers(flow.flow_r2s, T, K_r, K_s, threshold)
+    inliers_s = epipolar_inliers(flow.flow_s2r, se3_inverse(T), K_s, K_r, threshold)
+    mask_r = confident_inlier_mask(flow.confidence_r, inliers_r, config.mask.gamma, config.mask.mode)
+    mask_s = confident_inlier_mask(flow.confidence_s, inliers_s, config.mask.gamma, config.mask.mode)
+    return mask_r, mask_s * float(config.use_backward_flow)
+
+
+def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K_s: jax.Array,
+                        sparse: SparseMatches, config: PipelineConfig,
+                        depth_network: DepthNetworkInputs | None = None) -> PoseEstimate:
+    """Mask, WBA from both depth starts and refinement from ``initial`` (module docstring).
+
+    Args:
+      flow: both flows ``(H, W, 2)`` and confidences ``(H, W)``.
+      initial: the initial pose and the RANSAC inlier flags of ``sparse``.
+      K_r, K_s: ``(3, 3)`` intrinsics.
+      sparse: ``(M,)`` sparse matches (zero-weight padding allowed; ``M`` may be 0).
+      config: the pipeline configuration (static).
+      depth_network: the depth network and the images, when ``config.refinement.depth``
+        is "network".
+    """
+    dtype = flow.flow_r2s.dtype
+    K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
+    T0 = initial.T.astype(dtype)
+    mask_r, mask_s = confident_inlier_masks(flow, T0, K_r, K_s, config)
+    weight_r, weight_s = mask_r * flow.confidence_r, mask_s * flow.confidence_s
+    extra_weights = sparse.weights * initial.sparse_inliers * float(config.use_sparse_matches)
+    forward = DirectionSites(flow.flow_r2s, weight_r, ExtraSites(sparse.points_r, sparse.points_s, extra_weights))
+    backward = DirectionSites(flow.flow_s2r, weight_s, ExtraSites(sparse.points_s, sparse.points_r, extra_weights))
+    geometry = bundle_adjust_and_refine(T0, forward, backward, K_r, K_s, refinement=config.refinement,
+                                        wba=config.wba, depth_start=config.wba_depth_start,
+                                        depth_network=depth_network)
+    num_weighted = jnp.sum(weight_r > 0) + jnp.sum(weight_s > 0)
+    success = (initial.success & (initial.num_correspondences >= config.min_correspondences)
+               & (num_weighted >= config.min_correspondences) & jnp.all(jnp.isfinite(geometry.T)))
+    return PoseEstimate(
+        T=jnp.where(success, geometry.T, jnp.eye(4, dtype=dtype)),
+        depth_r=jnp.where(success, geometry.depth_r, 0.0), depth_s=jnp.where(success, geometry.depth_s, 0.0),
+        T_ransac=T0, mask_r=mask_r, mask_s=mask_s, num_correspondences=initial.num_correspondences,
+        num_inliers=initial.num_inliers, num_weighted=num_weighted, parallax_ok=geometry.parallax_ok & success,
+        ransac_success=initial.success, success=success, history=geometry.history)
+
+
+#: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage).
+refine_initial_pose_jit = solver_jit(refine_initial_pose, static_argnames="config")
 
 
 @partial(solver_jit, static_argnames="config")
-def estimate_pose_from_flow(flow_r2s, flow_s2r, confidence_r, confidence_s, K_r, K_s, key,
-                            config: PipelineConfig = PipelineConfig()) -> PoseEstimate:
-    """Pose and depth of one pair from its flows ``(H, W, 2)`` and confidences ``(H, W)``.
+def estimate_pose_from_flow(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches,
+                            key: jax.Array, config: PipelineConfig = PipelineConfig(),
+                            depth_network: DepthNetworkInputs | None = None) -> PoseEstimate:
+    """The JAX backend's post-flow pipeline: :func:`jax_initial_pose`, then :func:`refine_initial_pose`.
 
-    ``key`` seeds the grid sample's tie-breaking and the RANSAC hypotheses.
+    ``config.ransac`` must be a :class:`~dtvsfm_jax.pose.ransac.RansacConfig`; ``key``
+    seeds the grid sample and the RANSAC hypotheses.
     """
-    dtype = flow_r2s.dtype
-    K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
-    key_r, key_s, key_ransac = jax.random.split(key, 3)
-    sample = partial(sample_grid_top_k, gamma=config.gamma, grid_cells=config.grid_cells,
-                     per_cell=config.samples_per_cell)
-    points_r, points_s, weights = sample(flow_r2s, confidence_r, key=key_r)
-    if config.use_backward_flow:
-        back_s, back_r, back_weights = sample(flow_s2r, confidence_s, key=key_s)
-        points_r = jnp.concatenate([points_r, back_r])
-        points_s = jnp.concatenate([points_s, back_s])
-        weights = jnp.concatenate([weights, back_weights])
-    ransac = estimate_essential_ransac(points_r, points_s, K_r, K_s, key_ransac,
-                                       weights=(weights > 0).astype(dtype), config=ransac_config(config))
-    T0 = ransac.T_0to1.astype(dtype)
+    initial = jax_initial_pose(flow, K_r, K_s, sparse, key, config)
+    return refine_initial_pose(flow, initial, K_r, K_s, sparse, config, depth_network)
 
-    inliers_r = epipolar_inliers(flow_r2s, T0, K_r, K_s, config.ransac_threshold_px)
-    inliers_s = epipolar_inliers(flow_s2r, se3_inverse(T0), K_s, K_r, config.ransac_threshold_px)
-    mask_r = confident_inlier_mask(confidence_r, inliers_r, config.gamma, config.mask_mode)
-    mask_s = confident_inlier_mask(confidence_s, inliers_s, config.gamma, config.mask_mode)
-    mask_s = mask_s * float(config.use_backward_flow)
-    weight_r, weight_s = mask_r * confidence_r, mask_s * confidence_s
 
-    empty = (jnp.zeros((0, 2), dtype), jnp.zeros((0, 2), dtype), jnp.zeros((0,), dtype))
-    geometry = bundle_adjust_and_refine(T0, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, empty, empty,
-                                        refinement_iterations=config.refinement_iterations,
-                                        rbf_sigma=config.rbf_sigma, flow_mix=config.flow_mix,
-                                        wba_config=WBAConfig(iterations=config.wba_iterations),
-                                        depth_start=config.wba_depth_start)
-    enough = jnp.sum(weight_r > 0) + jnp.sum(weight_s > 0) >= config.min_correspondences
-    success = ransac.success & enough & jnp.all(jnp.isfinite(geometry.T))
-    eye = jnp.eye(4, dtype=dtype)
-    return PoseEstimate(
-        T=jnp.where(success, geometry.T, eye), depth_r=jnp.where(success, geometry.depth_r, 0.0),
-        depth_s=jnp.where(success, geometry.depth_s, 0.0), T_ransac=T0, mask_r=mask_r, mask_s=mask_s,
-        num_inliers=ransac.num_inliers, parallax_ok=geometry.parallax_ok & success, success=success,
-        history=geometry.history)
+def failure_reason(estimate: PoseEstimate, config: PipelineConfig) -> str | None:
+    """Why a (host-side, unbatched) estimate failed, in words; None when it succeeded."""
+    if bool(estimate.success):
+        return None
+    if int(estimate.num_correspondences) < config.min_correspondences:
+        return (f"too few confident correspondences ({int(estimate.num_correspondences)} < "
+                f"{config.min_correspondences})")
+    if not bool(estimate.ransac_success):
+        return "RANSAC failed (JAX RANSAC: too few valid correspondences or inliers in front of both cameras)"
+    if int(estimate.num_weighted) < config.min_correspondences:
+        return "too few confident RANSAC inliers for the bundle adjustment"
+    return "the bundle adjustment returned a non-finite pose"

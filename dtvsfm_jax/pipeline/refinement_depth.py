@@ -2,7 +2,7 @@
 
 A refinement round (:mod:`.refinement`) compares the predicted flow ``Y`` with the flow
 ``Y_ind = induced_flow(T, D)`` of the previous round's pose ``T`` and a depth ``D`` of
-each view. That depth comes from one of two sources (``PipelineConfig.refinement_depth``):
+each view. That depth comes from one of two sources (``RefinementConfig.depth``):
 
 - ``"wba"``: the previous round's WBA depth. Every WBA pixel has a depth of its own, so
   ``Y_ind`` reproduces the flow's component along the epipolar line exactly, and
@@ -22,27 +22,36 @@ with ``use_wba_depth`` is fed the WBA depth of the pixels with a positive initia
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+import dataclasses
+from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork
 from solvers.lie import se3_inverse
 
-#: Sources of the refinement rounds' depth.
-REFINEMENT_DEPTHS = ("wba", "network")
 
+@dataclasses.dataclass(frozen=True)
+class DepthNetworkInputs:
+    """What the depth network needs besides the pose (a pytree; ``config`` is static).
 
-class DepthNetworkInputs(NamedTuple):
-    """What the depth network needs besides the pose: its parameters and the two images ``(H, W, 3)``."""
+    ``config`` the network's configuration, ``params`` its parameters, ``image_r`` and
+    ``image_s`` the two images ``(H, W, 3)``.
+    """
 
+    config: DepthNetConfig
     params: Any
     image_r: jnp.ndarray
     image_s: jnp.ndarray
 
 
-def network_depths(network_config: DepthNetConfig, inputs: DepthNetworkInputs, T: jnp.ndarray, K_r: jnp.ndarray,
-                   K_s: jnp.ndarray, wba_depth_r: jnp.ndarray | None = None,
+jax.tree_util.register_dataclass(DepthNetworkInputs, data_fields=["params", "image_r", "image_s"],
+                                 meta_fields=["config"])
+
+
+def network_depths(inputs: DepthNetworkInputs, T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray,
+                   wba_depth_r: jnp.ndarray | None = None,
                    wba_depth_s: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The network's depth ``(H, W)`` of the reference and the source view at pose ``T``.
 
@@ -50,10 +59,10 @@ def network_depths(network_config: DepthNetConfig, inputs: DepthNetworkInputs, T
     normalised, and the depths are in units of ``||t|| = 1``). ``wba_depth_*`` (in the
     same unit, 0 = unknown) are used only by a network with ``use_wba_depth``.
     """
-    network = DepthNetwork(network_config)
+    network = DepthNetwork(inputs.config)
     norm = jnp.linalg.norm(T[:3, 3])
     T_unit = T.at[:3, 3].divide(jnp.maximum(norm, jnp.finfo(T.dtype).tiny))
-    use_wba = network_config.use_wba_depth
+    use_wba = inputs.config.use_wba_depth
 
     def depth(image_a, image_b, K_a, K_b, T_ab, wba):
         return network.apply(inputs.params, image_a[None], image_b[None], K_a[None], K_b[None], T_ab[None],

@@ -12,6 +12,8 @@ import dataclasses
 
 import numpy as np
 
+from solvers import Status
+
 SCALE_CONVENTION = "unit_translation"
 
 
@@ -22,11 +24,11 @@ class IterationRecord:
     iteration: int
     T_0to1: np.ndarray
     cost: float
-    converged: bool
+    status: str  # the solver's status name (solvers.Status), e.g. "converged", "max_iterations"
 
     def to_json(self) -> dict:
         return {"iteration": self.iteration, "T_0to1": self.T_0to1.tolist(), "cost": self.cost,
-                "converged": self.converged}
+                "status": self.status}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,12 +42,13 @@ class TwoViewResult:
       confidence_r, confidence_s: ``(H, W)`` flow confidences in ``[0, 1]``.
       mask_r, mask_s: ``(H, W)`` the paper's mask (confident RANSAC inliers), float 0/1.
       flow_r2s, flow_s2r: ``(H, W, 2)`` the predicted flows.
-      T_ransac: the RANSAC initial pose (after its polish, with ``ransac_polish_iterations``).
+      T_ransac: the initial pose of the RANSAC backend (after its MSAC polish).
       history: one :class:`IterationRecord` per bundle adjustment.
       timings_ms: wall time per stage in milliseconds.
       flags: what happened on the way: ``ransac_method``, ``ransac_fallback`` (the USAC
         fallback after an OpenCV ``solvePoly`` assertion), ``wba_status`` (the solver's
-        status name), ``num_correspondences``, ``num_inliers``.
+        status name), ``parallax_ok``, ``num_correspondences``, ``num_inliers``,
+        ``depth_source``.
       failed: True when no pose could be estimated; ``failure_reason`` says why, and the
         pose is then the identity and the depth maps are zero.
     """
@@ -89,3 +92,37 @@ class TwoViewResult:
             "timings_ms": self.timings_ms,
             "history": [record.to_json() for record in self.history],
         }
+
+
+def build_result(flow, flags: dict, timings_ms: dict, estimate=None, failure_reason: str | None = None) -> TwoViewResult:
+    """The :class:`TwoViewResult` of a run, success or failure: the one place a result is built.
+
+    Args:
+      flow: the run's :class:`~dtvsfm_jax.flow.base.FlowPrediction`.
+      flags: what happened so far (RANSAC method, counts); the WBA's status and the
+        parallax flag are added from ``estimate``.
+      timings_ms: wall time per stage.
+      estimate: the host copy of a :class:`~dtvsfm_jax.pipeline.post_flow.PoseEstimate`,
+        or None when the run stopped before the bundle adjustment.
+      failure_reason: why no pose was estimated, or None.
+    """
+    if estimate is not None:
+        flags = {**flags, "num_inliers": int(estimate.num_inliers),
+                 "wba_status": Status(int(estimate.history.status[-1])).name.lower(),
+                 "parallax_ok": bool(estimate.parallax_ok)}
+    if failure_reason is not None:
+        zeros = np.zeros(flow.shape, np.float32)
+        return TwoViewResult(
+            T_0to1=np.eye(4), depth_r=zeros, depth_s=zeros, confidence_r=flow.confidence_r,
+            confidence_s=flow.confidence_s, mask_r=zeros, mask_s=zeros, flow_r2s=flow.flow_r2s,
+            flow_s2r=flow.flow_s2r, T_ransac=np.eye(4), history=(), timings_ms=timings_ms, flags=flags,
+            failed=True, failure_reason=failure_reason)
+    history = tuple(IterationRecord(k, np.asarray(estimate.history.T[k], np.float64), float(estimate.history.cost[k]),
+                                    Status(int(estimate.history.status[k])).name.lower())
+                    for k in range(len(estimate.history.cost)))
+    return TwoViewResult(
+        T_0to1=np.asarray(estimate.T, np.float64), depth_r=np.asarray(estimate.depth_r),
+        depth_s=np.asarray(estimate.depth_s), confidence_r=flow.confidence_r, confidence_s=flow.confidence_s,
+        mask_r=np.asarray(estimate.mask_r), mask_s=np.asarray(estimate.mask_s), flow_r2s=flow.flow_r2s,
+        flow_s2r=flow.flow_s2r, T_ransac=np.asarray(estimate.T_ransac, np.float64), history=history,
+        timings_ms=timings_ms, flags=flags)
