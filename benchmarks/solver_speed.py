@@ -55,8 +55,8 @@ import scipy.sparse
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba_dense, wba_problem
+from solvers import GlobalParams
 from solvers.compilation import compiler_options
-from solvers.global_params import GlobalParams
 from solvers.lie import se3_exp, se3_inverse
 
 ITERATIONS = 10

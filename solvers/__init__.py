@@ -1,15 +1,58 @@
-"""Differentiable least squares for dense bundle adjustment, in JAX.
+"""Differentiable structured least squares in JAX (a dense bundle adjustment's solver).
 
-Imports only JAX (and optimistix / lineax); nothing from :mod:`dtvsfm_jax`.
+Imports only JAX; nothing from :mod:`dtvsfm_jax`. The public names are re-exported here
+(``__all__``); the submodules say how each piece works:
 
-* :mod:`solvers.lie`: SO(3), SE(3).
-* :mod:`solvers.global_params`: pose on SE(3) plus extra globals, left retraction.
-* :mod:`solvers.structured_problem`: "few globals + one scalar local per site" objectives,
-  their arrowhead linearisations by autodiff (Gauss-Newton and exact Hessian).
-* :mod:`solvers.arrowhead`: the arrowhead normal equations, damping, Schur reduction.
-* :mod:`solvers.levenberg_marquardt`: the iteration (fixed or tolerance mode).
-* :mod:`solvers.adjoints`: ``Unrolled()`` and ``Implicit()`` differentiation.
-* :mod:`solvers.least_squares`: ``solve(problem, x0, data, solver, adjoint)``.
+* :mod:`solvers.structured_problem`: "few globals + one scalar local per site" objectives
+  (:class:`StructuredProblem`, :class:`ProblemData`, :class:`Variables`) and their
+  arrowhead linearisations by autodiff (Gauss-Newton and exact Hessian).
+* :mod:`solvers.global_params`: :class:`GlobalParams`, a pose on SE(3) plus extra globals,
+  with the left retraction.
+* :mod:`solvers.arrowhead`: :class:`ArrowheadSystem`, its damping and Schur reduction
+  (the pieces a problem's closed-form fast path reuses).
+* :mod:`solvers.levenberg_marquardt`: :class:`LevenbergMarquardt`, the iteration (fixed or
+  tolerance mode), and its :class:`Solution`.
+* :mod:`solvers.adjoints`: :class:`Unrolled` and :class:`Implicit` differentiation.
+* :mod:`solvers.least_squares`: :func:`solve` ``(problem, x0, data, solver, adjoint)``.
 * :mod:`solvers.status`: termination codes.
-* :mod:`solvers.compilation`: XLA compiler options for programs containing the solver, ``jit``.
+
+Two modules are used by name rather than re-exported: :mod:`solvers.lie` (SO(3), SE(3))
+and :mod:`solvers.compilation` (XLA compiler options for programs containing the solver,
+and a ``jit`` that applies them).
 """
+
+from solvers.adjoints import Implicit, Unrolled
+from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
+                               solve_arrowhead, solve_reduced)
+from solvers.global_params import GlobalParams, num_global, retract_globals
+from solvers.least_squares import solve
+from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, Solution
+from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system, gauss_newton_system,
+                                        tangent_cost, tangent_gradient)
+
+__all__ = [
+    "ArrowheadSystem",
+    "GlobalParams",
+    "Implicit",
+    "LMState",
+    "LevenbergMarquardt",
+    "ProblemData",
+    "Solution",
+    "StructuredProblem",
+    "Unrolled",
+    "Variables",
+    "damp",
+    "damp_local",
+    "exact_system",
+    "gauss_newton_system",
+    "global_damping",
+    "local_floor",
+    "newton_step",
+    "num_global",
+    "retract_globals",
+    "solve",
+    "solve_arrowhead",
+    "solve_reduced",
+    "tangent_cost",
+    "tangent_gradient",
+]

@@ -60,7 +60,7 @@ class Implicit:
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def implicit_solution(problem: StructuredProblem, adjoint: Implicit, x_star: Variables, data: ProblemData):
+def _implicit_solution(problem: StructuredProblem, adjoint: Implicit, x_star: Variables, data: ProblemData):
     """Identity on ``x_star`` whose VJP with respect to ``data`` is the implicit one above."""
     return x_star
 
@@ -86,4 +86,4 @@ def _implicit_bwd(problem, adjoint, residuals, x_bar):
     return jax.tree_util.tree_map(jnp.zeros_like, x_star), data_bar
 
 
-implicit_solution.defvjp(_implicit_fwd, _implicit_bwd)
+_implicit_solution.defvjp(_implicit_fwd, _implicit_bwd)

@@ -30,8 +30,8 @@ Damping (Levenberg-Marquardt, Marquardt's diagonal scaling) replaces the diagona
 
 with dtype-dependent floors: ``floor_d = rho * max(max_i H_dd[i], tiny)`` keeps every site's
 division defined (a site with zero weight has ``H_dd = 0``, ``H_pd = 0``, ``x_d = 0`` and
-gets ``dd = 0``), ``floor_p = rho * max(mean(diag(H_pp)), tiny)``; ``rho`` is
-:func:`relative_floor` of the dtype (``1e2 * eps``).
+gets ``dd = 0``), ``floor_p = rho * max(mean(diag(H_pp)), tiny)``; ``rho = 1e2 * eps``
+of the dtype.
 
 The reduced system is solved after symmetric diagonal (Jacobi) scaling,
 ``(D S D + rho I) y = D b``, ``dp = D y`` with ``D = diag(S)^{-1/2}`` (entries of ``diag(S)``
@@ -62,20 +62,20 @@ class ArrowheadSystem(NamedTuple):
     g_d: tuple  # of (N_g,)
 
 
-def relative_floor(dtype) -> float:
+def _relative_floor(dtype) -> float:
     """Relative floor ``rho`` used for the damping floors and the reduced-system ridge."""
     return 1e2 * float(jnp.finfo(dtype).eps)
 
 
 def global_damping(diag_pp, damping):
     """``lambda * max(diag(H_pp), floor_p)``, the diagonal added to ``H_pp``."""
-    floor_p = relative_floor(diag_pp.dtype) * jnp.maximum(jnp.mean(diag_pp), jnp.finfo(diag_pp.dtype).tiny)
+    floor_p = _relative_floor(diag_pp.dtype) * jnp.maximum(jnp.mean(diag_pp), jnp.finfo(diag_pp.dtype).tiny)
     return damping * jnp.maximum(diag_pp, floor_p)
 
 
 def local_floor(H_dd_max):
     """``floor_d = rho * max(max_i H_dd[i], tiny)``."""
-    return relative_floor(H_dd_max.dtype) * jnp.maximum(H_dd_max, jnp.finfo(H_dd_max.dtype).tiny)
+    return _relative_floor(H_dd_max.dtype) * jnp.maximum(H_dd_max, jnp.finfo(H_dd_max.dtype).tiny)
 
 
 def damp_local(H_dd, damping, floor_d):
@@ -90,7 +90,7 @@ def damp(system: ArrowheadSystem, damping) -> ArrowheadSystem:
     return system._replace(H_pp=H_pp, H_dd=tuple(damp_local(h, damping, floor_d) for h in system.H_dd))
 
 
-def schur_complement(system: ArrowheadSystem, x_p, x_d):
+def _schur_complement(system: ArrowheadSystem, x_p, x_d):
     """``(S, b)`` of the module docstring for the right-hand side ``(x_p, x_d)``."""
     S = system.H_pp
     b = x_p
@@ -103,7 +103,7 @@ def schur_complement(system: ArrowheadSystem, x_p, x_d):
 
 def solve_reduced(S, b):
     """``dp`` with ``S dp = b``, solved after diagonal scaling (module docstring)."""
-    rho = relative_floor(S.dtype)
+    rho = _relative_floor(S.dtype)
     diag = jnp.diagonal(S)
     diag = jnp.maximum(diag, rho * jnp.maximum(jnp.max(diag), jnp.finfo(S.dtype).tiny))
     D = jax.lax.rsqrt(diag)
@@ -111,7 +111,7 @@ def solve_reduced(S, b):
     return D * jnp.linalg.solve(S_scaled, D * b)
 
 
-def back_substitute(system: ArrowheadSystem, dp, x_d):
+def _back_substitute(system: ArrowheadSystem, dp, x_d):
     """``dd_i = (x_d[i] - H_pd[:, i]^T dp) / H_dd[i]`` for every group."""
     return tuple((x - dp @ H_pd) / H_dd for H_pd, H_dd, x in zip(system.H_pd, system.H_dd, x_d))
 
@@ -122,9 +122,9 @@ def solve_arrowhead(system: ArrowheadSystem, x_p, x_d):
     ``system`` is used as given (damp it first with :func:`damp` where needed).
     Returns ``(dp (P,), dd tuple of (N_g,))``.
     """
-    S, b = schur_complement(system, x_p, x_d)
+    S, b = _schur_complement(system, x_p, x_d)
     dp = solve_reduced(S, b)
-    return dp, back_substitute(system, dp, x_d)
+    return dp, _back_substitute(system, dp, x_d)
 
 
 def newton_step(system: ArrowheadSystem, damping):

@@ -15,8 +15,8 @@ Convergence test after an accepted step: ``f(x) - f(x') <= rtol * f(x)``, or
 ``f(x') <= atol``, or a small step, ``max |dp| <= xtol`` and ``|dd_i| <= xtol (1 + |d_i|)``
 for every site (``xtol = None``: the square root of the dtype's machine epsilon).
 
-The solver has optimistix's shape: an immutable :class:`LMState` pytree and
-``init`` / ``step`` / ``terminate`` / ``postprocess``; :func:`run` drives it with
+The solver has optimistix's shape: an immutable :class:`LMState` pytree and the methods
+``init`` / ``step`` / ``terminate`` / ``postprocess``; ``run`` drives them with
 ``lax.scan`` for ``mode="fixed"`` (exactly ``max_iterations`` steps) or ``lax.while_loop``
 for ``mode="tolerance"`` (stop at convergence or after ``max_iterations``). Reverse-mode
 differentiation through the loop (the unrolled adjoint) needs a scan, so for
@@ -33,7 +33,35 @@ import jax
 import jax.numpy as jnp
 
 from solvers import status
-from solvers.structured_problem import ProblemData, StructuredProblem, Variables, cost, damped_step, retract
+from solvers.structured_problem import ProblemData, StructuredProblem, Variables
+
+
+class LMState(NamedTuple):
+    """Immutable iteration state."""
+
+    x: Variables
+    cost: jnp.ndarray
+    damping: jnp.ndarray
+    iteration: jnp.ndarray  # int32, steps taken
+    cost_history: jnp.ndarray  # (max_iterations + 1,), entry k = cost after step k
+    converged: jnp.ndarray  # bool
+    status: jnp.ndarray  # int32, see solvers.status
+
+
+class Solution(NamedTuple):
+    """What a solve returns (all arrays; ``status`` as in :mod:`solvers.status`)."""
+
+    x: Variables
+    cost: jnp.ndarray
+    cost_history: jnp.ndarray
+    iterations: jnp.ndarray
+    converged: jnp.ndarray
+    status: jnp.ndarray
+
+
+def _select(pred, a, b):
+    """``a`` where ``pred``, else ``b``, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(pred, u, v), a, b)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,115 +96,83 @@ class LevenbergMarquardt:
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be at least 1, got {self.max_iterations}")
 
+    def init(self, problem: StructuredProblem, x0: Variables, data: ProblemData) -> LMState:
+        """The state at ``x0``; the status starts as NO_DATA / NONFINITE where nothing can be solved."""
+        dtype = x0.globals.pose.dtype
+        cost0 = problem.cost(x0, data)
+        total_weight = sum(jnp.sum(w) for w in data.weights)
+        initial_status = jnp.where(
+            total_weight > 0, jnp.where(jnp.isfinite(cost0), status.MAX_ITERATIONS, status.NONFINITE), status.NO_DATA
+        ).astype(jnp.int32)
+        return LMState(
+            x=x0,
+            cost=cost0,
+            damping=jnp.asarray(self.initial_damping, dtype),
+            iteration=jnp.zeros((), jnp.int32),
+            cost_history=jnp.full((self.max_iterations + 1,), cost0, dtype),
+            converged=jnp.zeros((), bool),
+            status=initial_status,
+        )
 
-class LMState(NamedTuple):
-    """Immutable iteration state."""
+    def step(self, problem: StructuredProblem, state: LMState, data: ProblemData) -> LMState:
+        """One iteration: linearise, damped Schur step, accept or reject (module docstring)."""
+        dp, dd = problem.damped_step(state.x, data, state.damping)
+        x_trial = problem.retract(state.x, dp, dd)
+        cost_trial = problem.cost(x_trial, data)
+        solvable = state.status == status.MAX_ITERATIONS  # not NO_DATA / NONFINITE
+        finite = jnp.isfinite(cost_trial)
+        if self.adaptive_damping:
+            accept = solvable & finite & (cost_trial <= state.cost)
+            damping = jnp.where(
+                accept,
+                jnp.maximum(state.damping * self.damping_decrease, self.min_damping),
+                jnp.minimum(state.damping * self.damping_increase, self.max_damping),
+            ).astype(state.damping.dtype)
+        else:
+            accept = solvable & finite
+            damping = state.damping
+        decrease = state.cost - cost_trial
+        xtol = self.xtol if self.xtol is not None else float(jnp.finfo(state.cost.dtype).eps) ** 0.5
+        small_step = jnp.max(jnp.abs(dp)) <= xtol
+        for delta, d in zip(dd, state.x.locals):
+            small_step = small_step & jnp.all(jnp.abs(delta) <= xtol * (1.0 + jnp.abs(d)))
+        met = accept & ((decrease <= self.rtol * state.cost) | (cost_trial <= self.atol) | small_step)
+        new_cost = jnp.where(accept, cost_trial, state.cost)
+        converged = state.converged | met
+        iteration = state.iteration + 1
+        return LMState(
+            x=_select(accept, x_trial, state.x),
+            cost=new_cost,
+            damping=damping,
+            iteration=iteration,
+            cost_history=state.cost_history.at[iteration].set(new_cost),
+            converged=converged,
+            status=jnp.where(solvable & converged, status.CONVERGED, state.status).astype(jnp.int32),
+        )
 
-    x: Variables
-    cost: jnp.ndarray
-    damping: jnp.ndarray
-    iteration: jnp.ndarray  # int32, steps taken
-    cost_history: jnp.ndarray  # (max_iterations + 1,), entry k = cost after step k
-    converged: jnp.ndarray  # bool
-    status: jnp.ndarray  # int32, see solvers.status
+    def terminate(self, state: LMState):
+        """True once converged, after ``max_iterations`` steps, or when nothing can be solved."""
+        unsolvable = (state.status == status.NO_DATA) | (state.status == status.NONFINITE)
+        return state.converged | (state.iteration >= self.max_iterations) | unsolvable
 
+    def postprocess(self, state: LMState) -> Solution:
+        """Pad the cost history past the last step with the final cost."""
+        steps = jnp.arange(self.max_iterations + 1)
+        history = jnp.where(steps <= state.iteration, state.cost_history, state.cost)
+        return Solution(state.x, state.cost, history, state.iteration, state.converged, state.status)
 
-class Solution(NamedTuple):
-    """What a solve returns (all arrays; ``status`` as in :mod:`solvers.status`)."""
+    def run(self, problem: StructuredProblem, x0: Variables, data: ProblemData,
+            differentiable: bool = False) -> Solution:
+        """Iterate from ``x0``; ``differentiable`` asks for a reverse-differentiable loop."""
+        state = self.init(problem, x0, data)
+        if self.mode == "fixed":
+            state, _ = jax.lax.scan(lambda s, _: (self.step(problem, s, data), None), state, None,
+                                    length=self.max_iterations)
+        elif differentiable:
+            def frozen_step(s, _):
+                return _select(self.terminate(s), s, self.step(problem, s, data)), None
 
-    x: Variables
-    cost: jnp.ndarray
-    cost_history: jnp.ndarray
-    iterations: jnp.ndarray
-    converged: jnp.ndarray
-    status: jnp.ndarray
-
-
-def init(solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables, data: ProblemData) -> LMState:
-    """The state at ``x0``; the status starts as NO_DATA / NONFINITE where nothing can be solved."""
-    dtype = x0.globals.pose.dtype
-    cost0 = cost(problem, x0, data)
-    total_weight = sum(jnp.sum(w) for w in data.weights)
-    initial_status = jnp.where(
-        total_weight > 0, jnp.where(jnp.isfinite(cost0), status.MAX_ITERATIONS, status.NONFINITE), status.NO_DATA
-    ).astype(jnp.int32)
-    return LMState(
-        x=x0,
-        cost=cost0,
-        damping=jnp.asarray(solver.initial_damping, dtype),
-        iteration=jnp.zeros((), jnp.int32),
-        cost_history=jnp.full((solver.max_iterations + 1,), cost0, dtype),
-        converged=jnp.zeros((), bool),
-        status=initial_status,
-    )
-
-
-def _select(pred, a, b):
-    return jax.tree_util.tree_map(lambda u, v: jnp.where(pred, u, v), a, b)
-
-
-def step(solver: LevenbergMarquardt, problem: StructuredProblem, state: LMState, data: ProblemData) -> LMState:
-    """One iteration: linearise, damped Schur step, accept or reject (module docstring)."""
-    dp, dd = damped_step(problem, state.x, data, state.damping)
-    x_trial = retract(problem, state.x, dp, dd)
-    cost_trial = cost(problem, x_trial, data)
-    solvable = state.status == status.MAX_ITERATIONS  # not NO_DATA / NONFINITE
-    finite = jnp.isfinite(cost_trial)
-    if solver.adaptive_damping:
-        accept = solvable & finite & (cost_trial <= state.cost)
-        damping = jnp.where(
-            accept,
-            jnp.maximum(state.damping * solver.damping_decrease, solver.min_damping),
-            jnp.minimum(state.damping * solver.damping_increase, solver.max_damping),
-        ).astype(state.damping.dtype)
-    else:
-        accept = solvable & finite
-        damping = state.damping
-    decrease = state.cost - cost_trial
-    xtol = solver.xtol if solver.xtol is not None else float(jnp.finfo(state.cost.dtype).eps) ** 0.5
-    small_step = jnp.max(jnp.abs(dp)) <= xtol
-    for delta, d in zip(dd, state.x.locals):
-        small_step = small_step & jnp.all(jnp.abs(delta) <= xtol * (1.0 + jnp.abs(d)))
-    met = accept & ((decrease <= solver.rtol * state.cost) | (cost_trial <= solver.atol) | small_step)
-    new_cost = jnp.where(accept, cost_trial, state.cost)
-    converged = state.converged | met
-    iteration = state.iteration + 1
-    return LMState(
-        x=_select(accept, x_trial, state.x),
-        cost=new_cost,
-        damping=damping,
-        iteration=iteration,
-        cost_history=state.cost_history.at[iteration].set(new_cost),
-        converged=converged,
-        status=jnp.where(solvable & converged, status.CONVERGED, state.status).astype(jnp.int32),
-    )
-
-
-def terminate(solver: LevenbergMarquardt, state: LMState):
-    """True once converged, after ``max_iterations`` steps, or when nothing can be solved."""
-    unsolvable = (state.status == status.NO_DATA) | (state.status == status.NONFINITE)
-    return state.converged | (state.iteration >= solver.max_iterations) | unsolvable
-
-
-def postprocess(solver: LevenbergMarquardt, state: LMState) -> Solution:
-    """Pad the cost history past the last step with the final cost."""
-    steps = jnp.arange(solver.max_iterations + 1)
-    history = jnp.where(steps <= state.iteration, state.cost_history, state.cost)
-    return Solution(state.x, state.cost, history, state.iteration, state.converged, state.status)
-
-
-def run(solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables, data: ProblemData,
-        differentiable: bool = False) -> Solution:
-    """Iterate from ``x0``; ``differentiable`` asks for a reverse-differentiable loop."""
-    state = init(solver, problem, x0, data)
-    if solver.mode == "fixed":
-        state, _ = jax.lax.scan(lambda s, _: (step(solver, problem, s, data), None), state, None,
-                                length=solver.max_iterations)
-    elif differentiable:
-        def frozen_step(s, _):
-            return _select(terminate(solver, s), s, step(solver, problem, s, data)), None
-
-        state, _ = jax.lax.scan(frozen_step, state, None, length=solver.max_iterations)
-    else:
-        state = jax.lax.while_loop(lambda s: ~terminate(solver, s), lambda s: step(solver, problem, s, data), state)
-    return postprocess(solver, state)
+            state, _ = jax.lax.scan(frozen_step, state, None, length=self.max_iterations)
+        else:
+            state = jax.lax.while_loop(lambda s: ~self.terminate(s), lambda s: self.step(problem, s, data), state)
+        return self.postprocess(state)

@@ -66,6 +66,8 @@ class ProblemData(NamedTuple):
 class StructuredProblem:
     """The residual functions (static); see the module docstring.
 
+    The solver asks a problem for :meth:`retract`, :meth:`cost` and :meth:`damped_step`.
+
     Attributes:
       residual_fns: one ``r(globals, local, site_data, shared) -> (m,)`` per site group,
         written for one site (they are vmapped).
@@ -74,7 +76,8 @@ class StructuredProblem:
         depth), or None.
       linearize_fn: optional replacement of :func:`gauss_newton_system`,
         ``(x, data) -> (ArrowheadSystem, cost)``.
-      cost_fn: optional replacement of :func:`cost`, ``(x, data) -> cost``.
+      cost_fn: optional replacement of the cost from the residual functions,
+        ``(x, data) -> f(x)``.
       damped_step_fn: optional fused replacement of "linearise, damp, Schur-solve",
         ``(x, data, damping) -> (dp, dd)``; it must return
         :func:`solvers.arrowhead.newton_step` of :func:`gauss_newton_system`.
@@ -87,20 +90,32 @@ class StructuredProblem:
     cost_fn: Callable | None = None
     damped_step_fn: Callable | None = None
 
+    def retract(self, x: Variables, dp, dd) -> Variables:
+        """``x (+) (dp, dd)``."""
+        locals_ = tuple(d + delta for d, delta in zip(x.locals, dd))
+        if self.local_lower_bound is not None:
+            locals_ = tuple(jnp.maximum(d, jnp.asarray(self.local_lower_bound, d.dtype)) for d in locals_)
+        return Variables(retract_globals(x.globals, dp), locals_)
 
-def retract(problem: StructuredProblem, x: Variables, dp, dd) -> Variables:
-    """``x (+) (dp, dd)``."""
-    locals_ = tuple(d + delta for d, delta in zip(x.locals, dd))
-    if problem.local_lower_bound is not None:
-        locals_ = tuple(jnp.maximum(d, jnp.asarray(problem.local_lower_bound, d.dtype)) for d in locals_)
-    return Variables(retract_globals(x.globals, dp), locals_)
+    def cost(self, x: Variables, data: ProblemData):
+        """``f(x)``, by ``cost_fn`` where the problem supplies one."""
+        if self.cost_fn is not None:
+            return self.cost_fn(x, data)
+        return _reference_cost(self, x, data)
+
+    def damped_step(self, x: Variables, data: ProblemData, damping):
+        """The damped Gauss-Newton step ``(dp, dd)`` at ``x`` (fused where the problem has it)."""
+        if self.damped_step_fn is not None:
+            return self.damped_step_fn(x, data, damping)
+        system, _ = gauss_newton_system(self, x, data)
+        return newton_step(system, damping)
 
 
 def _group_residuals(fn, globals_, locals_, sites, shared):
     return jax.vmap(fn, in_axes=(None, 0, 0, None))(globals_, locals_, sites, shared)
 
 
-def reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData):
+def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData):
     """``f(x)`` from the residual functions."""
     total = jnp.zeros((), x.globals.pose.dtype)
     for fn, d, s, w, c in zip(problem.residual_fns, x.locals, data.sites, data.weights, data.shared):
@@ -112,17 +127,10 @@ def reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData):
     return total
 
 
-def cost(problem: StructuredProblem, x: Variables, data: ProblemData):
-    """``f(x)``, by ``cost_fn`` where the problem supplies one."""
-    if problem.cost_fn is not None:
-        return problem.cost_fn(x, data)
-    return reference_cost(problem, x, data)
-
-
 def tangent_cost(problem: StructuredProblem, x: Variables, data: ProblemData, dp, dd):
     """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart)."""
     moved = Variables(retract_globals(x.globals, dp), tuple(d + delta for d, delta in zip(x.locals, dd)))
-    return reference_cost(problem, moved, data)
+    return _reference_cost(problem, moved, data)
 
 
 def tangent_gradient(problem: StructuredProblem, x: Variables, data: ProblemData):
@@ -131,14 +139,6 @@ def tangent_gradient(problem: StructuredProblem, x: Variables, data: ProblemData
     dp0 = jnp.zeros(num_global(x.globals), dtype)
     dd0 = tuple(jnp.zeros_like(d) for d in x.locals)
     return jax.grad(lambda dp, dd: tangent_cost(problem, x, data, dp, dd), argnums=(0, 1))(dp0, dd0)
-
-
-def damped_step(problem: StructuredProblem, x: Variables, data: ProblemData, damping):
-    """The damped Gauss-Newton step ``(dp, dd)`` at ``x`` (fused where the problem has it)."""
-    if problem.damped_step_fn is not None:
-        return problem.damped_step_fn(x, data, damping)
-    system, _ = gauss_newton_system(problem, x, data)
-    return newton_step(system, damping)
 
 
 def gauss_newton_system(problem: StructuredProblem, x: Variables, data: ProblemData):

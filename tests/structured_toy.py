@@ -11,9 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from solvers.global_params import GlobalParams
+from solvers import GlobalParams, ProblemData, StructuredProblem, Variables
 from solvers.lie import se3_exp, se3_inverse
-from solvers.structured_problem import ProblemData, StructuredProblem, Variables
 
 FOCAL = 50.0
 

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 import structured_toy
-from solvers.arrowhead import damp, newton_step, solve_arrowhead
-from solvers.global_params import num_global, retract_globals
-from solvers.structured_problem import exact_system, gauss_newton_system, tangent_cost
+from solvers import (damp, exact_system, gauss_newton_system, newton_step, num_global, retract_globals,
+                     solve_arrowhead, tangent_cost)
 
 
 gauss_newton = jax.jit(lambda x, data: gauss_newton_system(structured_toy.PROBLEM, x, data))

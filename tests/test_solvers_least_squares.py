@@ -7,12 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import structured_toy
-from solvers import status
-from solvers.adjoints import Implicit, Unrolled
-from solvers.least_squares import solve
-from solvers.levenberg_marquardt import LevenbergMarquardt
+from solvers import Implicit, LevenbergMarquardt, Unrolled, solve, status, tangent_gradient
 from solvers.lie import se3_log
-from solvers.structured_problem import tangent_gradient
 
 TIGHT = LevenbergMarquardt(max_iterations=60, mode="tolerance", rtol=0.0, xtol=1e-13)
 UNROLLED = LevenbergMarquardt(max_iterations=40, mode="fixed", adaptive_damping=False)

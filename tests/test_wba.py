@@ -11,12 +11,9 @@ import optimistix as optx
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from solvers import status
-from solvers.arrowhead import damp, newton_step
+from solvers import GlobalParams, ProblemData, Variables, damp, gauss_newton_system, newton_step, status
 from solvers.compilation import jit as solver_jit
-from solvers.global_params import GlobalParams
 from solvers.lie import se3_exp, se3_inverse, so3_log
-from solvers.structured_problem import ProblemData, Variables, gauss_newton_system
 
 
 def smooth_depth(height, width, seed, dtype):

@@ -5,8 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from dtvsfm_jax.geometry import MIN_DEPTH
-from solvers.adjoints import Implicit, Unrolled
-from solvers.levenberg_marquardt import LevenbergMarquardt
+from solvers import Implicit, LevenbergMarquardt, Unrolled
 
 
 @dataclasses.dataclass(frozen=True)
