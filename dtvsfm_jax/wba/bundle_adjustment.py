@@ -52,12 +52,9 @@ from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_poin
 from dtvsfm_jax.wba.closed_form import (direction_blocks, direction_cost, direction_depth_step, direction_max_H_dd,
                                         direction_reduced, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
-from solvers import status
-from solvers.arrowhead import ArrowheadSystem, global_damping, local_floor, solve_reduced
-from solvers.global_params import GlobalParams
-from solvers.least_squares import solve
+from solvers import (ArrowheadSystem, GlobalParams, ProblemData, StructuredProblem, Variables, global_damping,
+                     local_floor, solve, solve_reduced, status)
 from solvers.lie import se3_inverse
-from solvers.structured_problem import ProblemData, StructuredProblem, Variables
 
 
 class WBAResult(NamedTuple):
