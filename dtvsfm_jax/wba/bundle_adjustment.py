@@ -49,8 +49,8 @@ import jax
 import jax.numpy as jnp
 
 from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_points
-from dtvsfm_jax.wba.closed_form import (direction_blocks, direction_cost, direction_depth_step, direction_max_H_dd,
-                                        direction_reduced, translational_parallax)
+from dtvsfm_jax.wba.closed_form import (Direction, direction_blocks, direction_cost, direction_depth_step,
+                                        direction_max_H_dd, direction_reduced, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
 from solvers import (ArrowheadSystem, GlobalParams, ProblemData, StructuredProblem, Variables, global_damping,
                      local_floor, solve, solve_reduced, status)
@@ -102,18 +102,17 @@ def _gauge_residual(globals_, sqrt_mu):
     return (sqrt_mu * 0.5 * (jnp.sum(t * t) - 1.0))[None]
 
 
-def _directions(x: Variables, data: ProblemData):
-    """Per direction: ``(backward, depth, sites, weights, K_a, K_b)``."""
-    return [(backward, d, sites, w, K_a, K_b)
+def _directions(x: Variables, data: ProblemData, min_depth):
+    """The forward (reference sites) and backward (source sites) :class:`Direction` at ``x``."""
+    return [Direction(x.globals.pose, K_a, K_b, sites, w, d, backward, min_depth)
             for backward, d, sites, w, (K_a, K_b) in zip((False, True), x.locals, data.sites, data.weights,
                                                           data.shared)]
 
 
 def _closed_form_cost(x: Variables, data: ProblemData, min_depth):
-    pose = x.globals.pose
     total = _gauge_residual(x.globals, data.prior)[0] ** 2 * 0.5
-    for backward, d, sites, w, K_a, K_b in _directions(x, data):
-        total = total + direction_cost(pose, K_a, K_b, sites, w, d, min_depth, backward)
+    for direction in _directions(x, data, min_depth):
+        total = total + direction_cost(direction)
     return total
 
 
@@ -125,35 +124,31 @@ def _gauge_jacobian(x: Variables, data: ProblemData):
 
 def _closed_form_damped_step(x: Variables, data: ProblemData, damping, min_depth):
     """The damped Schur-reduced step, fused (:mod:`dtvsfm_jax.wba.closed_form`)."""
-    pose = x.globals.pose
-    directions = _directions(x, data)
-    floor_d = local_floor(jnp.max(jnp.stack([direction_max_H_dd(pose, K_a, K_b, sites, w, d, min_depth, backward)
-                                             for backward, d, sites, w, K_a, K_b in directions])))
+    directions = _directions(x, data, min_depth)
+    floor_d = local_floor(jnp.max(jnp.stack([direction_max_H_dd(direction) for direction in directions])))
     J_prior = _gauge_jacobian(x, data)
     S = jnp.outer(J_prior, J_prior)
     b = -J_prior * _gauge_residual(x.globals, data.prior)[0]
     diag_pp = J_prior * J_prior
-    for backward, d, sites, w, K_a, K_b in directions:
-        S_dir, b_dir, diag_dir = direction_reduced(pose, K_a, K_b, sites, w, d, min_depth, backward, damping, floor_d)
-        S, b, diag_pp = S + S_dir, b + b_dir, diag_pp + diag_dir
+    for direction in directions:
+        share = direction_reduced(direction, damping, floor_d)
+        S, b, diag_pp = S + share.S, b + share.b, diag_pp + share.diag_pp
     dp = solve_reduced(S + jnp.diag(global_damping(diag_pp, damping)), b)
-    dd = tuple(direction_depth_step(pose, K_a, K_b, sites, w, d, min_depth, backward, damping, floor_d, dp)
-               for backward, d, sites, w, K_a, K_b in directions)
+    dd = tuple(direction_depth_step(direction, damping, floor_d, dp) for direction in directions)
     return dp, dd
 
 
 def _closed_form_linearize(x: Variables, data: ProblemData, min_depth):
-    pose = x.globals.pose
     J_prior = _gauge_jacobian(x, data)
     r_prior = _gauge_residual(x.globals, data.prior)[0]
     H_pp, g_p, total = jnp.outer(J_prior, J_prior), J_prior * r_prior, 0.5 * r_prior**2
     H_pd, H_dd, g_d = [], [], []
-    for backward, d, sites, w, K_a, K_b in _directions(x, data):
-        blocks = direction_blocks(pose, K_a, K_b, sites, w, d, min_depth, backward)
-        H_pp, g_p, total = H_pp + blocks[0], g_p + blocks[3], total + blocks[5]
-        H_pd.append(blocks[1])
-        H_dd.append(blocks[2])
-        g_d.append(blocks[4])
+    for direction in _directions(x, data, min_depth):
+        blocks = direction_blocks(direction)
+        H_pp, g_p, total = H_pp + blocks.H_pp, g_p + blocks.g_p, total + blocks.cost
+        H_pd.append(blocks.H_pd)
+        H_dd.append(blocks.H_dd)
+        g_d.append(blocks.g_d)
     return ArrowheadSystem(H_pp, tuple(H_pd), tuple(H_dd), g_p, tuple(g_d)), total
 
 
@@ -219,10 +214,10 @@ def _with_unit_translation(T, depths):
     return T.at[:3, 3].multiply(scale), tuple(d * scale for d in depths)
 
 
-def _parallax_ok(T, depth, sites, weights, K_a, K_b, min_depth, min_parallax_px):
+def _parallax_ok(direction: Direction, min_parallax_px):
     """Weighted mean of the translational induced flow ``|pi(R X + t) - pi(R X)|`` >= threshold."""
-    full = translational_parallax(T, K_a, K_b, sites, depth, min_depth)
-    mean = jnp.sum(weights * full) / jnp.maximum(jnp.sum(weights), jnp.finfo(T.dtype).tiny)
+    full, weights = translational_parallax(direction), direction.weights
+    mean = jnp.sum(weights * full) / jnp.maximum(jnp.sum(weights), jnp.finfo(direction.T.dtype).tiny)
     return mean >= min_parallax_px
 
 
@@ -270,8 +265,9 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     no_data = solution.status == status.NO_DATA
     x = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), x0, solution.x)
     T, (depth_r, depth_s) = _with_unit_translation(x.globals.pose, x.locals)
-    parallax = _parallax_ok(jax.lax.stop_gradient(T), jax.lax.stop_gradient(depth_r), sites_r[0], sites_r[1], K_r,
-                            K_s, config.min_depth, config.min_parallax_px) & ~no_data
+    forward = Direction(T=jax.lax.stop_gradient(T), K_a=K_r, K_b=K_s, sites=sites_r[0], weights=sites_r[1],
+                        depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
+    parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
     return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations,
                      solution.converged, solution.status, parallax)
 

@@ -28,8 +28,8 @@ Depth derivative: ``dX/dZ = A rho``, ``J_Z = g . (A rho)``. Points with ``X_z <=
 get zero weight (as in the reference, whose residual is zero there).
 
 Fused Schur reduction. With ``J`` the site's 2x6 pose Jacobian, ``j`` its depth column
-(2,), ``H_dd~ = w |j|^2 (1 + lambda) + floor_d`` (the damping of
-:func:`solvers.arrowhead.damp`), the site's share of the reduced system is::
+(2,), ``H_dd = w |j|^2`` and ``H_dd~ = H_dd + lambda max(H_dd, 0) + floor_d`` (its damping,
+:func:`solvers.arrowhead.damp_local`), the site's share of the reduced system is::
 
     S_i = J^T M J,   b_i = -J^T M e,   M = w I - (w^2 / H_dd~) j j^T        (2x2)
 
@@ -42,13 +42,99 @@ and ``M = w n n^T + w (1 - c) u u^T`` with ``u = j / |j|``, ``n`` its normal and
 the sums of their products (one fused pass over the sites) give the reduced matrix and
 right-hand side; ``diag(H_pp) = sum w (J_u^2 + J_v^2)`` for the Marquardt damping is
 ``diag(S_schur) + sum c w (u^T J)^2``. The depth step is back-substituted per site,
-``dd = -w j^T (e + J dp) / H_dd~``. Sites enter as flat arrays ``(px, py, qx, qy)``.
+``dd = -w j^T (e + J dp) / H_dd~``.
+
+A direction enters as one :class:`Direction` (its pose, cameras, sites, weights and depths;
+sites as flat arrays ``(px, py, qx, qy)``); the results are named tuples
+(:class:`DirectionTerms`, :class:`DirectionBlocks`, :class:`ReducedShare`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+
+from solvers import damp_local
+
+
+@dataclasses.dataclass(frozen=True)
+class Direction:
+    """One direction of the two-view objective: the sites of camera ``a`` seen in camera ``b``.
+
+    A pytree whose leaves are the arrays; ``backward`` and ``min_depth`` are static
+    (pytree metadata), so a :class:`Direction` can pass an optimisation barrier, ``jit``
+    or ``vmap`` boundary and still select its branch in Python.
+
+    Attributes:
+      T: ``(4, 4)`` relative pose, reference to source (``X_s = R X_r + t``).
+      K_a, K_b: ``(3, 3)`` intrinsics of the sites' camera and of the destination camera.
+      sites: ``(px, py, qx, qy)``, flat ``(N,)`` arrays: pixel ``p`` and target ``q``.
+      weights: ``(N,)`` weights ``w``.
+      depth: ``(N,)`` depths ``Z``.
+      backward: False for ``a = r, b = s`` (``A = R, c = t``), True for ``a = s, b = r``
+        (``A = R^T, c = -R^T t``).
+      min_depth: points with ``X_z <= min_depth`` count as behind camera ``b``.
+    """
+
+    T: jnp.ndarray
+    K_a: jnp.ndarray
+    K_b: jnp.ndarray
+    sites: tuple
+    weights: jnp.ndarray
+    depth: jnp.ndarray
+    backward: bool
+    min_depth: float
+
+
+jax.tree_util.register_dataclass(Direction, data_fields=["T", "K_a", "K_b", "sites", "weights", "depth"],
+                                 meta_fields=["backward", "min_depth"])
+
+
+class DirectionTerms(NamedTuple):
+    """Per-pixel Jacobian rows and residuals of one direction (module docstring).
+
+    ``J_u``, ``J_v``: tuples of six ``(N,)`` arrays, ``d/d(v, w)`` of ``u`` and ``v``;
+    ``J_u_Z``, ``J_v_Z``: ``(N,)``, the depth column ``j``; ``e_u``, ``e_v``: ``(N,)``
+    residual ``e``; ``w``: ``(N,)`` weight, zeroed for points behind camera ``b``.
+    """
+
+    J_u: tuple
+    J_v: tuple
+    J_u_Z: jnp.ndarray
+    J_v_Z: jnp.ndarray
+    e_u: jnp.ndarray
+    e_v: jnp.ndarray
+    w: jnp.ndarray
+
+
+class DirectionBlocks(NamedTuple):
+    """One direction's Gauss-Newton blocks and cost (see :mod:`solvers.arrowhead`).
+
+    ``H_pp`` (6, 6), ``H_pd`` (6, N), ``H_dd`` (N,), ``g_p`` (6,), ``g_d`` (N,),
+    ``cost = 1/2 sum w |e|^2``.
+    """
+
+    H_pp: jnp.ndarray
+    H_pd: jnp.ndarray
+    H_dd: jnp.ndarray
+    g_p: jnp.ndarray
+    g_d: jnp.ndarray
+    cost: jnp.ndarray
+
+
+class ReducedShare(NamedTuple):
+    """One direction's share of the damped Schur-reduced system (module docstring).
+
+    ``S`` (6, 6) the reduced matrix ``sum_i S_i``, ``b`` (6,) its right-hand side
+    ``sum_i b_i``, ``diag_pp`` (6,) ``diag(H_pp)`` for the Marquardt damping.
+    """
+
+    S: jnp.ndarray
+    b: jnp.ndarray
+    diag_pp: jnp.ndarray
 
 
 def _own_pass(*operands):
@@ -69,11 +155,12 @@ def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _camera_points(T, K_a, sites, depth, backward: bool):
+def _camera_points(direction: Direction):
     """``(R, rho, m = A rho, X = Z m + c)`` as tuples of flat arrays."""
-    px, py = sites[0], sites[1]
-    R, t = T[:3, :3], T[:3, 3]
-    A, c = (R.T, -(R.T @ t)) if backward else (R, t)
+    px, py = direction.sites[0], direction.sites[1]
+    K_a, depth = direction.K_a, direction.depth
+    R, t = direction.T[:3, :3], direction.T[:3, 3]
+    A, c = (R.T, -(R.T @ t)) if direction.backward else (R, t)
     rho_y = (py - K_a[1, 2]) / K_a[1, 1]
     rho_x = (px - K_a[0, 2] - K_a[0, 1] * rho_y) / K_a[0, 0]
     m = tuple(A[k, 0] * rho_x + A[k, 1] * rho_y + A[k, 2] for k in range(3))
@@ -90,21 +177,17 @@ def _projection(K_b, X, min_depth):
     return u, v, iz, in_front
 
 
-def direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
-    """Per-pixel Jacobian rows and residuals of one direction (module docstring).
-
-    Returns ``(J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w)``: ``J_u``, ``J_v`` tuples of six
-    ``(N,)`` arrays (d/d(v, w)), the rest ``(N,)``; ``w`` is the weight, zeroed for
-    points behind camera ``b``.
-    """
-    R, (rho_x, rho_y), m, X = _camera_points(T, K_a, sites, depth, backward)
-    u, v, iz, in_front = _projection(K_b, X, min_depth)
+def direction_terms(direction: Direction) -> DirectionTerms:
+    """Per-pixel Jacobian rows and residuals of one direction (module docstring)."""
+    R, (rho_x, rho_y), m, X = _camera_points(direction)
+    K_b, depth, sites, weights = direction.K_b, direction.depth, direction.sites, direction.weights
+    u, v, iz, in_front = _projection(K_b, X, direction.min_depth)
     fx, skew, cx, fy, cy = K_b[0, 0], K_b[0, 1], K_b[0, 2], K_b[1, 1], K_b[1, 2]
     g_u = (fx * iz, skew * iz, -(u - cx) * iz)
     g_v = (jnp.zeros_like(iz), fy * iz, -(v - cy) * iz)
 
     def pose_row(g):
-        if backward:
+        if direction.backward:
             h = tuple(R[k, 0] * g[0] + R[k, 1] * g[1] + R[k, 2] * g[2] for k in range(3))
             Y = (depth * rho_x, depth * rho_y, depth)
             return (-h[0], -h[1], -h[2]) + _cross(h, Y)
@@ -114,29 +197,31 @@ def direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward: boo
         return g[0] * m[0] + g[1] * m[1] + g[2] * m[2]
 
     w = jnp.where(in_front, weights, jnp.zeros_like(weights))
-    return pose_row(g_u), pose_row(g_v), depth_entry(g_u), depth_entry(g_v), u - sites[2], v - sites[3], w
+    return DirectionTerms(pose_row(g_u), pose_row(g_v), depth_entry(g_u), depth_entry(g_v), u - sites[2],
+                          v - sites[3], w)
 
 
-def direction_cost(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
+def direction_cost(direction: Direction):
     """``1/2 sum w |pi_b(X) - q|^2`` of one direction (no Jacobians)."""
-    T, K_a, K_b, sites, weights, depth = _own_pass(T, K_a, K_b, sites, weights, depth)
-    _, _, _, X = _camera_points(T, K_a, sites, depth, backward)
-    u, v, _, in_front = _projection(K_b, X, min_depth)
-    e_u, e_v = u - sites[2], v - sites[3]
+    (direction,) = _own_pass(direction)
+    _, _, _, X = _camera_points(direction)
+    u, v, _, in_front = _projection(direction.K_b, X, direction.min_depth)
+    e_u, e_v = u - direction.sites[2], v - direction.sites[3]
+    weights = direction.weights
     return 0.5 * jnp.sum(jnp.where(in_front, weights, jnp.zeros_like(weights)) * (e_u * e_u + e_v * e_v))
 
 
-def translational_parallax(T, K_a, K_b, sites, depth, min_depth):
-    """Per site ``|pi_b(R Y + t) - pi_b(R Y)|``: the pixel motion due to the translation."""
-    _, _, m, X = _camera_points(T, K_a, sites, depth, False)
-    u, v, _, _ = _projection(K_b, X, min_depth)
-    u_rot, v_rot, _, _ = _projection(K_b, tuple(depth * m_k for m_k in m), min_depth)
+def translational_parallax(direction: Direction):
+    """Per site ``|pi_b(A Y + c) - pi_b(A Y)|``: the pixel motion due to the translation (no weights)."""
+    _, _, m, X = _camera_points(direction)
+    u, v, _, _ = _projection(direction.K_b, X, direction.min_depth)
+    u_rot, v_rot, _, _ = _projection(direction.K_b, tuple(direction.depth * m_k for m_k in m), direction.min_depth)
     return jnp.sqrt((u - u_rot) ** 2 + (v - v_rot) ** 2)
 
 
-def direction_blocks(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
-    """``(H_pp (6, 6), H_pd (6, N), H_dd (N,), g_p (6,), g_d (N,), cost)`` of one direction."""
-    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
+def direction_blocks(direction: Direction) -> DirectionBlocks:
+    """The Gauss-Newton blocks ``(H_pp, H_pd, H_dd, g_p, g_d)`` and the cost of one direction."""
+    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)
     J_u, J_v = jnp.stack(J_u), jnp.stack(J_v)
     wJ_u, wJ_v = w * J_u, w * J_v
     H_pp = wJ_u @ J_u.T + wJ_v @ J_v.T
@@ -145,13 +230,13 @@ def direction_blocks(T, K_a, K_b, sites, weights, depth, min_depth, backward: bo
     H_dd = w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z)
     g_d = w * (J_u_Z * e_u + J_v_Z * e_v)
     cost = 0.5 * jnp.sum(w * (e_u * e_u + e_v * e_v))
-    return H_pp, H_pd, H_dd, g_p, g_d, cost
+    return DirectionBlocks(H_pp, H_pd, H_dd, g_p, g_d, cost)
 
 
-def direction_max_H_dd(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool):
+def direction_max_H_dd(direction: Direction):
     """``max_i H_dd[i]`` of one direction (the scale of the depth damping floor)."""
-    T, K_a, K_b, sites, weights, depth = _own_pass(T, K_a, K_b, sites, weights, depth)
-    _, _, J_u_Z, J_v_Z, _, _, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
+    (direction,) = _own_pass(direction)
+    _, _, J_u_Z, J_v_Z, _, _, w = direction_terms(direction)
     return jnp.max(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), initial=0.0)
 
 
@@ -173,17 +258,16 @@ def _fused_sums_jvp(primals, tangents):
     return _fused_sums(arrays), tuple(jnp.sum(t) for t in arrays_dot)
 
 
-def direction_reduced(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool, damping, floor_d):
-    """This direction's ``(S_schur (6, 6), b (6,), diag(H_pp) (6,))`` (module docstring).
+def direction_reduced(direction: Direction, damping, floor_d) -> ReducedShare:
+    """This direction's share ``(S_schur, b, diag(H_pp))`` of the reduced system (module docstring).
 
     The 21 entries of ``S_schur``, the 6 of ``b`` and the 6 of the extra diagonal term
     are sums over sites of products of the feature rows, taken in one fused pass.
     """
-    T, K_a, K_b, sites, weights, depth, damping, floor_d = _own_pass(T, K_a, K_b, sites, weights, depth, damping,
-                                                                     floor_d)
-    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
+    direction, damping, floor_d = _own_pass(direction, damping, floor_d)
+    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)
     j2 = J_u_Z * J_u_Z + J_v_Z * J_v_Z
-    c = w * j2 / (w * j2 * (1.0 + damping) + floor_d)
+    c = w * j2 / damp_local(w * j2, damping, floor_d)
     has_j = j2 > 0
     inv_norm = jax.lax.rsqrt(jnp.where(has_j, j2, jnp.ones_like(j2)))
     unit_u = jnp.where(has_j, J_u_Z * inv_norm, jnp.ones_like(j2))
@@ -199,16 +283,14 @@ def direction_reduced(T, K_a, K_b, sites, weights, depth, min_depth, backward: b
     gram = dict(zip(pairs, sums[:len(pairs)]))
     S = jnp.stack([jnp.stack([gram[min(k, l), max(k, l)] for l in range(6)]) for k in range(6)])
     b = -jnp.stack([gram[k, 6] for k in range(6)])
-    return S, b, jnp.diagonal(S) + jnp.stack(sums[len(pairs):])
+    return ReducedShare(S, b, jnp.diagonal(S) + jnp.stack(sums[len(pairs):]))
 
 
-def direction_depth_step(T, K_a, K_b, sites, weights, depth, min_depth, backward: bool, damping, floor_d, dp):
+def direction_depth_step(direction: Direction, damping, floor_d, dp):
     """Back-substituted depth step ``dd = -w j^T (e + J dp) / H_dd~`` of one direction."""
-    T, K_a, K_b, sites, weights, depth, damping, floor_d, dp = _own_pass(T, K_a, K_b, sites, weights, depth,
-                                                                         damping, floor_d, dp)
-    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(T, K_a, K_b, sites, weights, depth, min_depth, backward)
-    j2 = J_u_Z * J_u_Z + J_v_Z * J_v_Z
-    H_dd = w * j2 * (1.0 + damping) + floor_d
+    direction, damping, floor_d, dp = _own_pass(direction, damping, floor_d, dp)
+    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)
+    H_dd = damp_local(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), damping, floor_d)
     lin_u = e_u + sum(dp[k] * J_u[k] for k in range(6))
     lin_v = e_v + sum(dp[k] * J_v[k] for k in range(6))
     return -w * (J_u_Z * lin_u + J_v_Z * lin_v) / H_dd
