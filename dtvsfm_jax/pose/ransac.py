@@ -57,7 +57,9 @@ per-pair keys. float32 by default; float64 inputs stay float64 when x64 is enabl
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -192,14 +194,204 @@ def sample_minimal_sets(key: jnp.ndarray, valid: jnp.ndarray, num_sets: int,
     return jax.vmap(draw)(jax.random.split(key, num_sets))
 
 
+class Correspondences(NamedTuple):
+    """The cleaned correspondences every stage of :func:`estimate_essential_ransac` reads.
+
+    ``x_r``, ``x_s``: ``(N, 3)`` normalised homogeneous coordinates; ``K_r``, ``K_s``:
+    ``(3, 3)`` intrinsics; ``weights``: ``(N,)``, zero where not ``valid``; ``valid``:
+    ``(N,)`` bool; ``threshold_sq``: ``tau^2`` in pixels^2.
+    """
+
+    x_r: jnp.ndarray
+    x_s: jnp.ndarray
+    K_r: jnp.ndarray
+    K_s: jnp.ndarray
+    weights: jnp.ndarray
+    valid: jnp.ndarray
+    threshold_sq: jnp.ndarray
+
+
+class Hypotheses(NamedTuple):
+    """Essential matrices ``E`` ``(..., 3, 3)`` and their MSAC costs ``(...)``."""
+
+    E: jnp.ndarray
+    cost: jnp.ndarray
+
+
+class PolishedPose(NamedTuple):
+    """``R`` ``(3, 3)``, unit ``t`` ``(3,)`` and the MSAC cost of ``E = [t]_x R`` after the polish."""
+
+    R: jnp.ndarray
+    t: jnp.ndarray
+    cost: jnp.ndarray
+
+
 def _msac_cost(error_sq: jnp.ndarray, weights: jnp.ndarray, threshold_sq) -> jnp.ndarray:
     """``sum_i w_i min(d_i^2, tau^2)`` (entries of zero weight contribute nothing)."""
     return jnp.sum(jnp.where(weights > 0, weights * jnp.minimum(error_sq, threshold_sq), 0.0))
 
 
+def _correspondences(points_r, points_s, K_r, K_s, weights, threshold_px) -> Correspondences:
+    """Inputs cast to a float dtype; non-finite or non-positive entries get weight 0 and zero coordinates."""
+    dtype = jnp.promote_types(jnp.result_type(points_r, points_s), jnp.float32)
+    points_r = jnp.asarray(points_r, dtype)
+    points_s = jnp.asarray(points_s, dtype)
+    K_r = jnp.asarray(K_r, dtype)
+    K_s = jnp.asarray(K_s, dtype)
+    weights = jnp.ones(points_r.shape[:1], dtype) if weights is None else jnp.asarray(weights, dtype)
+    finite_input = (jnp.all(jnp.isfinite(points_r), axis=-1) & jnp.all(jnp.isfinite(points_s), axis=-1)
+                    & jnp.isfinite(weights))
+    valid = finite_input & (weights > 0)
+    weights = jnp.where(valid, weights, 0.0)
+    points_r = jnp.where(valid[:, None], points_r, 0.0)
+    points_s = jnp.where(valid[:, None], points_s, 0.0)
+    return Correspondences(normalise_pixels(K_r, points_r), normalise_pixels(K_s, points_s), K_r, K_s, weights,
+                           valid, jnp.asarray(threshold_px, dtype) ** 2)
+
+
+def _essential_cost(data: Correspondences, E):
+    """Scoring: the MSAC cost of ``E`` on the squared Sampson distances in pixels (inf if not finite)."""
+    cost = _msac_cost(sampson_error_px(E, data.x_r, data.x_s, data.K_r, data.K_s), data.weights, data.threshold_sq)
+    return jnp.where(jnp.isfinite(cost) & jnp.all(jnp.isfinite(E)), cost, jnp.inf)
+
+
+def _inliers(data: Correspondences, E):
+    """Valid correspondences with Sampson distance ``d_i < tau``."""
+    return data.valid & (sampson_error_px(E, data.x_r, data.x_s, data.K_r, data.K_s) < data.threshold_sq)
+
+
+def _eight_point_hypothesis(data: Correspondences, indices) -> Hypotheses:
+    """``E`` of the unweighted 8-point algorithm on one minimal set, and its cost."""
+    E = weighted_eight_point(data.x_r[indices], data.x_s[indices], jnp.ones((MINIMAL_SET_SIZE,), data.x_r.dtype))
+    return Hypotheses(E, _essential_cost(data, E))
+
+
+def _homography_hypothesis(data: Correspondences, focal, indices):
+    """``H`` of 4 correspondences and the MSAC cost of its transfer error in pixels (``focal`` times it)."""
+    H = four_point_homography(data.x_r[indices], data.x_s[indices])
+    cost = _msac_cost((focal * transfer_error(H, data.x_r, data.x_s)) ** 2, data.weights, data.threshold_sq)
+    return H, jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+
+
+def _plane_hypothesis(data: Correspondences, threshold_normalised, H, key) -> Hypotheses:
+    """``H`` refined on its inliers and completed by the epipole of the off-plane parallax; ``E`` and its cost."""
+    H = refine_homography(H, data.x_r, data.x_s, data.weights, 2.0 * threshold_normalised)
+    E = essential_from_plane(H, epipole_from_parallax(H, data.x_r, data.x_s, data.weights,
+                                                      3.0 * threshold_normalised, key))
+    return Hypotheses(E, _essential_cost(data, E))
+
+
+def _plane_hypotheses(data: Correspondences, key, config: RansacConfig) -> Hypotheses:
+    """Step 1, plane and parallax: the ``PLANE_MODELS`` cheapest homographies turned into essential matrices.
+
+    The homographies of ``fold_in(key, 1)``'s 4-point sets are scored in batches by their
+    transfer error (one pass each); the epipoles draw from ``fold_in(key, 2)``.
+    """
+    plane_sets = sample_minimal_sets(jax.random.fold_in(key, 1), data.valid, config.num_plane_hypotheses,
+                                     HOMOGRAPHY_SET_SIZE)
+    focal = 0.5 * (data.K_s[0, 0] + data.K_s[1, 1])
+    batch_size = min(config.hypotheses_per_batch, config.num_hypotheses, config.num_plane_hypotheses)
+    homographies, homography_costs = jax.lax.map(functools.partial(_homography_hypothesis, data, focal), plane_sets,
+                                                 batch_size=batch_size)
+    num_planes = min(PLANE_MODELS, config.num_plane_hypotheses)
+    _, best_planes = jax.lax.top_k(-homography_costs, num_planes)
+    return jax.vmap(functools.partial(_plane_hypothesis, data, config.threshold_px / focal))(
+        homographies[best_planes], jax.random.split(jax.random.fold_in(key, 2), num_planes))
+
+
+def _hypotheses(data: Correspondences, key, config: RansacConfig) -> Hypotheses:
+    """Steps 1-2: the scored 8-point hypotheses of ``key``'s minimal sets (in batches), then the plane ones."""
+    minimal_sets = sample_minimal_sets(key, data.valid, config.num_hypotheses)
+    hypotheses = jax.lax.map(functools.partial(_eight_point_hypothesis, data), minimal_sets,
+                             batch_size=min(config.hypotheses_per_batch, config.num_hypotheses))
+    if config.num_plane_hypotheses == 0:
+        return hypotheses
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), hypotheses,
+                                  _plane_hypotheses(data, key, config))
+
+
+def _refinement_step(data: Correspondences, hypothesis: Hypotheses) -> Hypotheses:
+    """One Sampson-reweighted 8-point step on the inliers of ``E``, kept only if it lowers the cost."""
+    gradient_floor = jnp.sqrt(jnp.finfo(data.x_r.dtype).tiny)
+    _, gradient_sq = sampson_terms(hypothesis.E, data.x_r, data.x_s, data.K_r, data.K_s)
+    informative = _inliers(data, hypothesis.E) & (gradient_sq > gradient_floor)
+    irls_weights = jnp.where(informative, data.weights / jnp.where(informative, gradient_sq, 1.0), 0.0)
+    irls_weights = irls_weights / jnp.maximum(jnp.max(irls_weights), gradient_floor)
+    E_new = weighted_eight_point(data.x_r, data.x_s, irls_weights)
+    cost_new = _essential_cost(data, E_new)
+    better = cost_new < hypothesis.cost
+    return Hypotheses(jnp.where(better, E_new, hypothesis.E), jnp.where(better, cost_new, hypothesis.cost))
+
+
+def _refined(data: Correspondences, iterations: int, hypothesis: Hypotheses) -> Hypotheses:
+    """``iterations`` refinement steps from one hypothesis."""
+    return jax.lax.fori_loop(0, iterations, lambda _, h: _refinement_step(data, h), hypothesis)
+
+
+def _refine_locally(data: Correspondences, hypotheses: Hypotheses, config: RansacConfig):
+    """Step 3: ``refinement_iterations`` steps on each of the cheapest hypotheses; the cheapest refined ``E``."""
+    num_refined = min(config.num_refined_hypotheses, config.num_hypotheses, hypotheses.cost.shape[0])
+    _, top = jax.lax.top_k(-hypotheses.cost, num_refined)
+    refined = jax.vmap(functools.partial(_refined, data, config.refinement_iterations))(
+        Hypotheses(hypotheses.E[top], hypotheses.cost[top]))
+    return refined.E[jnp.argmin(refined.cost)]
+
+
+def _pose_by_cheirality(data: Correspondences, E):
+    """Step 4: the ``(R, t)`` of ``E`` with the most inliers in front of both cameras."""
+    R, t, _ = select_pose_by_cheirality(E, data.x_r, data.x_s, _inliers(data, E).astype(data.x_r.dtype))
+    return R, t
+
+
+def _polish(data: Correspondences, R, t, config: RansacConfig) -> PolishedPose:
+    """Step 4, polish: ``pose_iterations`` Levenberg-Marquardt steps on the Sampson error over ``(R, t)``."""
+    return PolishedPose(*refine_pose_sampson(R, t, data.x_r, data.x_s, data.K_r, data.K_s, data.weights,
+                                             config.threshold_px, config.pose_iterations))
+
+
+def _achieved_confidence(num_inliers, num_valid, num_hypotheses: int, dtype):
+    """``1 - (1 - eps^8)^H`` for the inlier ratio ``eps = num_inliers / num_valid``."""
+    inlier_ratio = jnp.where(num_valid > 0, num_inliers / jnp.maximum(num_valid, 1), 0.0).astype(dtype)
+    all_inlier_probability = jnp.clip(inlier_ratio**MINIMAL_SET_SIZE, 0.0, 1.0 - jnp.finfo(dtype).eps)
+    return -jnp.expm1(num_hypotheses * jnp.log1p(-all_inlier_probability))
+
+
+def _report(data: Correspondences, pose: PolishedPose, config: RansacConfig) -> EssentialRansacResult:
+    """The result of the polished pose: inliers, counts, flags, confidence; identity pose if not finite."""
+    dtype = data.x_r.dtype
+    E = essential_from_pose(pose.R, pose.t)
+    inlier_mask = _inliers(data, E)
+    in_front = in_front_of_both(pose.R, pose.t, data.x_r, data.x_s)
+    T = jnp.eye(4, dtype=dtype).at[:3, :3].set(pose.R).at[:3, 3].set(pose.t)
+    num_valid = jnp.sum(data.valid).astype(jnp.int32)
+    num_inliers = jnp.sum(inlier_mask).astype(jnp.int32)
+    num_in_front = jnp.sum(inlier_mask & in_front).astype(jnp.int32)
+    enough_points = num_valid >= config.min_points
+    finite = jnp.isfinite(pose.cost) & jnp.all(jnp.isfinite(T)) & jnp.all(jnp.isfinite(E))
+    achieved_confidence = _achieved_confidence(num_inliers, num_valid, config.num_hypotheses, dtype)
+    return EssentialRansacResult(
+        T_0to1=jnp.where(finite, T, jnp.eye(4, dtype=dtype)),
+        E=jnp.where(finite, E, jnp.zeros((3, 3), dtype)),
+        inlier_mask=inlier_mask,
+        num_valid=num_valid,
+        num_inliers=num_inliers,
+        num_in_front=num_in_front,
+        cost=jnp.where(finite, pose.cost, 0.0).astype(dtype),
+        achieved_confidence=achieved_confidence,
+        enough_points=enough_points,
+        finite=finite,
+        confidence_reached=achieved_confidence >= config.confidence,
+        success=enough_points & finite & (num_in_front >= config.min_points),
+    )
+
+
 @jax.jit
 def estimate_essential_ransac(points_r, points_s, K_r, K_s, key, weights=None, config: RansacConfig = RansacConfig()):
     """Relative pose from pixel correspondences by RANSAC on the essential matrix.
+
+    The stages of the module docstring in sequence: hypotheses (8-point and, if enabled,
+    plane and parallax) with their costs, local refinement of the cheapest, the pose by
+    cheirality, its polish, the report.
 
     Args:
       points_r, points_s: ``(N, 2)`` pixel coordinates ``(x, y)`` in the reference and
@@ -215,123 +407,7 @@ def estimate_essential_ransac(points_r, points_s, K_r, K_s, key, weights=None, c
     Returns:
       :class:`EssentialRansacResult`.
     """
-    dtype = jnp.promote_types(jnp.result_type(points_r, points_s), jnp.float32)
-    points_r = jnp.asarray(points_r, dtype)
-    points_s = jnp.asarray(points_s, dtype)
-    K_r = jnp.asarray(K_r, dtype)
-    K_s = jnp.asarray(K_s, dtype)
-    weights = jnp.ones(points_r.shape[:1], dtype) if weights is None else jnp.asarray(weights, dtype)
-
-    finite_input = (jnp.all(jnp.isfinite(points_r), axis=-1) & jnp.all(jnp.isfinite(points_s), axis=-1)
-                    & jnp.isfinite(weights))
-    valid = finite_input & (weights > 0)
-    weights = jnp.where(valid, weights, 0.0)
-    points_r = jnp.where(valid[:, None], points_r, 0.0)
-    points_s = jnp.where(valid[:, None], points_s, 0.0)
-    x_r = normalise_pixels(K_r, points_r)
-    x_s = normalise_pixels(K_s, points_s)
-    threshold_sq = jnp.asarray(config.threshold_px, dtype) ** 2
-
-    def cost_of(E):
-        cost = _msac_cost(sampson_error_px(E, x_r, x_s, K_r, K_s), weights, threshold_sq)
-        return jnp.where(jnp.isfinite(cost) & jnp.all(jnp.isfinite(E)), cost, jnp.inf)
-
-    # 1-2. Hypotheses from minimal sets, scored in batches.
-    minimal_sets = sample_minimal_sets(key, valid, config.num_hypotheses)
-    unit = jnp.ones((MINIMAL_SET_SIZE,), dtype)
-
-    def hypothesis(indices):
-        E = weighted_eight_point(x_r[indices], x_s[indices], unit)
-        return E, cost_of(E)
-
-    batch_size = min(config.hypotheses_per_batch, config.num_hypotheses)
-    hypotheses, costs = jax.lax.map(hypothesis, minimal_sets, batch_size=batch_size)
-    if config.num_plane_hypotheses > 0:
-        # Plane-and-parallax: score the 4-point homographies by the MSAC cost of their
-        # transfer error (one pass each), then build an essential matrix from the best few.
-        plane_sets = sample_minimal_sets(jax.random.fold_in(key, 1), valid, config.num_plane_hypotheses,
-                                         HOMOGRAPHY_SET_SIZE)
-        focal = 0.5 * (K_s[0, 0] + K_s[1, 1])
-
-        def homography(indices):
-            H = four_point_homography(x_r[indices], x_s[indices])
-            cost = _msac_cost((focal * transfer_error(H, x_r, x_s)) ** 2, weights, threshold_sq)
-            return H, jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-
-        homographies, homography_costs = jax.lax.map(
-            homography, plane_sets, batch_size=min(batch_size, config.num_plane_hypotheses))
-        num_planes = min(PLANE_MODELS, config.num_plane_hypotheses)
-        _, best_planes = jax.lax.top_k(-homography_costs, num_planes)
-        threshold_normalised = config.threshold_px / focal
-
-        def plane_hypothesis(H, subkey):
-            H = refine_homography(H, x_r, x_s, weights, 2.0 * threshold_normalised)
-            E = essential_from_plane(H, epipole_from_parallax(H, x_r, x_s, weights, 3.0 * threshold_normalised,
-                                                              subkey))
-            return E, cost_of(E)
-
-        plane_hypotheses, plane_costs = jax.vmap(plane_hypothesis)(
-            homographies[best_planes], jax.random.split(jax.random.fold_in(key, 2), num_planes))
-        hypotheses = jnp.concatenate([hypotheses, plane_hypotheses])
-        costs = jnp.concatenate([costs, plane_costs])
-
-    # 3. Local refinement of the best few: Sampson-reweighted 8-point on the inliers,
-    #    each step kept only when it lowers the cost; the best refined model wins.
-    gradient_floor = jnp.sqrt(jnp.finfo(dtype).tiny)
-
-    def refine(_, state):
-        E, cost = state
-        _, gradient_sq = sampson_terms(E, x_r, x_s, K_r, K_s)
-        inliers = valid & (sampson_error_px(E, x_r, x_s, K_r, K_s) < threshold_sq)
-        informative = inliers & (gradient_sq > gradient_floor)
-        irls_weights = jnp.where(informative, weights / jnp.where(informative, gradient_sq, 1.0), 0.0)
-        irls_weights = irls_weights / jnp.maximum(jnp.max(irls_weights), gradient_floor)
-        E_new = weighted_eight_point(x_r, x_s, irls_weights)
-        cost_new = cost_of(E_new)
-        better = cost_new < cost
-        return jnp.where(better, E_new, E), jnp.where(better, cost_new, cost)
-
-    num_refined = min(config.num_refined_hypotheses, config.num_hypotheses)
-    _, top = jax.lax.top_k(-costs, min(num_refined, costs.shape[0]))
-    refined, refined_costs = jax.vmap(
-        lambda E, cost: jax.lax.fori_loop(0, config.refinement_iterations, refine, (E, cost))
-    )(hypotheses[top], costs[top])
-    best = jnp.argmin(refined_costs)
-    E, cost = refined[best], refined_costs[best]
-
-    # 4. Pose by cheirality on the inliers, then Levenberg-Marquardt on the Sampson error.
-    inlier_mask = valid & (sampson_error_px(E, x_r, x_s, K_r, K_s) < threshold_sq)
-    R, t, _ = select_pose_by_cheirality(E, x_r, x_s, inlier_mask.astype(dtype))
-    R, t, cost = refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, config.threshold_px, config.pose_iterations)
-    E = essential_from_pose(R, t)
-    inlier_mask = valid & (sampson_error_px(E, x_r, x_s, K_r, K_s) < threshold_sq)
-    in_front = in_front_of_both(R, t, x_r, x_s)
-    T = jnp.eye(4, dtype=dtype).at[:3, :3].set(R).at[:3, 3].set(t)
-
-    num_valid = jnp.sum(valid).astype(jnp.int32)
-    num_inliers = jnp.sum(inlier_mask).astype(jnp.int32)
-    num_in_front = jnp.sum(inlier_mask & in_front).astype(jnp.int32)
-    enough_points = num_valid >= config.min_points
-    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(T)) & jnp.all(jnp.isfinite(E))
-    success = enough_points & finite & (num_in_front >= config.min_points)
-
-    inlier_ratio = jnp.where(num_valid > 0, num_inliers / jnp.maximum(num_valid, 1), 0.0).astype(dtype)
-    all_inlier_probability = jnp.clip(inlier_ratio**MINIMAL_SET_SIZE, 0.0, 1.0 - jnp.finfo(dtype).eps)
-    achieved_confidence = -jnp.expm1(config.num_hypotheses * jnp.log1p(-all_inlier_probability))
-
-    T = jnp.where(finite, T, jnp.eye(4, dtype=dtype))
-    E = jnp.where(finite, E, jnp.zeros((3, 3), dtype))
-    return EssentialRansacResult(
-        T_0to1=T,
-        E=E,
-        inlier_mask=inlier_mask,
-        num_valid=num_valid,
-        num_inliers=num_inliers,
-        num_in_front=num_in_front,
-        cost=jnp.where(finite, cost, 0.0).astype(dtype),
-        achieved_confidence=achieved_confidence,
-        enough_points=enough_points,
-        finite=finite,
-        confidence_reached=achieved_confidence >= config.confidence,
-        success=success,
-    )
+    data = _correspondences(points_r, points_s, K_r, K_s, weights, config.threshold_px)
+    E = _refine_locally(data, _hypotheses(data, key, config), config)
+    R, t = _pose_by_cheirality(data, E)
+    return _report(data, _polish(data, R, t, config), config)
