@@ -54,7 +54,7 @@ from dtvsfm_jax.reweighting import ConfidenceReweighting  # noqa: E402
 from dtvsfm_jax.reweighting.structured_outliers import MovingObjectConfig, moving_object_pairs  # noqa: E402
 from dtvsfm_jax.reweighting.training import PairBatch, make_batch, make_train_step, reweighted_wba  # noqa: E402
 from dtvsfm_jax.wba import WBAConfig  # noqa: E402
-from solvers import status  # noqa: E402
+from solvers import Status  # noqa: E402
 from solvers.compilation import jit as solver_jit  # noqa: E402
 from solvers.lie import so3_exp  # noqa: E402
 
@@ -155,7 +155,7 @@ def run(config: ExperimentConfig, json_path: Path) -> dict:
     implicit, unrolled = (WBAConfig(iterations=config.wba_iterations, adjoint=a) for a in ("implicit", "unrolled"))
     solve = solver_jit(lambda p, b: reweighted_wba(model, p, b, implicit))
     evaluate = lambda p, b: solve(p, b).T  # noqa: E731
-    converged = lambda p, b: float(np.mean(np.asarray(solve(p, b).status) == status.CONVERGED))  # noqa: E731
+    converged = lambda p, b: float(np.mean(np.asarray(solve(p, b).status) == Status.CONVERGED))  # noqa: E731
 
     # Baselines on the held-out pairs: raw confidence (a network that outputs 1), the oracle.
     ones = jax.tree_util.tree_map(jnp.zeros_like, params)

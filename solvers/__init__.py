@@ -14,7 +14,7 @@ Imports only JAX; nothing from :mod:`dtvsfm_jax`. The public names are re-export
   tolerance mode), and its :class:`Solution`.
 * :mod:`solvers.adjoints`: :class:`Unrolled` and :class:`Implicit` differentiation.
 * :mod:`solvers.least_squares`: :func:`solve` ``(problem, x0, data, solver, adjoint)``.
-* :mod:`solvers.status`: termination codes.
+* :mod:`solvers.status`: :class:`Status`, how a solve ended (an ``int32`` code inside ``jit``).
 
 Two modules are used by name rather than re-exported: :mod:`solvers.lie` (SO(3), SE(3))
 and :mod:`solvers.compilation` (XLA compiler options for programs containing the solver,
@@ -27,6 +27,7 @@ from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping
 from solvers.global_params import GlobalParams, num_global, retract_globals
 from solvers.least_squares import solve
 from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, Solution
+from solvers.status import Status
 from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system, gauss_newton_system,
                                         tangent_cost, tangent_gradient)
 
@@ -38,6 +39,7 @@ __all__ = [
     "LevenbergMarquardt",
     "ProblemData",
     "Solution",
+    "Status",
     "StructuredProblem",
     "Unrolled",
     "Variables",

@@ -3,7 +3,7 @@
 ``solve(problem, x0, data, solver, adjoint)`` runs ``solver.run``
 and returns its :class:`Solution`. Only ``solution.x`` carries derivatives:
 with :class:`Unrolled` through the loop, with :class:`Implicit` by the implicit function
-theorem at the solution (:mod:`solvers.adjoints`); cost, history and flags are data.
+theorem at the solution (:mod:`solvers.adjoints`); cost, history and status are data.
 """
 
 from __future__ import annotations

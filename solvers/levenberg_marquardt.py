@@ -32,7 +32,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from solvers import status
+from solvers.status import Status
 from solvers.structured_problem import ProblemData, StructuredProblem, Variables
 
 
@@ -44,18 +44,16 @@ class LMState(NamedTuple):
     damping: jnp.ndarray
     iteration: jnp.ndarray  # int32, steps taken
     cost_history: jnp.ndarray  # (max_iterations + 1,), entry k = cost after step k
-    converged: jnp.ndarray  # bool
-    status: jnp.ndarray  # int32, see solvers.status
+    status: jnp.ndarray  # int32, a Status code
 
 
 class Solution(NamedTuple):
-    """What a solve returns (all arrays; ``status`` as in :mod:`solvers.status`)."""
+    """What a solve returns (all arrays; ``status`` an ``int32`` :class:`Status` code)."""
 
     x: Variables
     cost: jnp.ndarray
     cost_history: jnp.ndarray
     iterations: jnp.ndarray
-    converged: jnp.ndarray
     status: jnp.ndarray
 
 
@@ -102,7 +100,7 @@ class LevenbergMarquardt:
         cost0 = problem.cost(x0, data)
         total_weight = sum(jnp.sum(w) for w in data.weights)
         initial_status = jnp.where(
-            total_weight > 0, jnp.where(jnp.isfinite(cost0), status.MAX_ITERATIONS, status.NONFINITE), status.NO_DATA
+            total_weight > 0, jnp.where(jnp.isfinite(cost0), Status.MAX_ITERATIONS, Status.NONFINITE), Status.NO_DATA
         ).astype(jnp.int32)
         return LMState(
             x=x0,
@@ -110,7 +108,6 @@ class LevenbergMarquardt:
             damping=jnp.asarray(self.initial_damping, dtype),
             iteration=jnp.zeros((), jnp.int32),
             cost_history=jnp.full((self.max_iterations + 1,), cost0, dtype),
-            converged=jnp.zeros((), bool),
             status=initial_status,
         )
 
@@ -119,7 +116,7 @@ class LevenbergMarquardt:
         dp, dd = problem.damped_step(state.x, data, state.damping)
         x_trial = problem.retract(state.x, dp, dd)
         cost_trial = problem.cost(x_trial, data)
-        solvable = state.status == status.MAX_ITERATIONS  # not NO_DATA / NONFINITE
+        solvable = state.status == Status.MAX_ITERATIONS  # neither converged already, nor NO_DATA / NONFINITE
         finite = jnp.isfinite(cost_trial)
         if self.adaptive_damping:
             accept = solvable & finite & (cost_trial <= state.cost)
@@ -138,7 +135,6 @@ class LevenbergMarquardt:
             small_step = small_step & jnp.all(jnp.abs(delta) <= xtol * (1.0 + jnp.abs(d)))
         met = accept & ((decrease <= self.rtol * state.cost) | (cost_trial <= self.atol) | small_step)
         new_cost = jnp.where(accept, cost_trial, state.cost)
-        converged = state.converged | met
         iteration = state.iteration + 1
         return LMState(
             x=_select(accept, x_trial, state.x),
@@ -146,20 +142,18 @@ class LevenbergMarquardt:
             damping=damping,
             iteration=iteration,
             cost_history=state.cost_history.at[iteration].set(new_cost),
-            converged=converged,
-            status=jnp.where(solvable & converged, status.CONVERGED, state.status).astype(jnp.int32),
+            status=jnp.where(met, Status.CONVERGED, state.status).astype(jnp.int32),
         )
 
     def terminate(self, state: LMState):
         """True once converged, after ``max_iterations`` steps, or when nothing can be solved."""
-        unsolvable = (state.status == status.NO_DATA) | (state.status == status.NONFINITE)
-        return state.converged | (state.iteration >= self.max_iterations) | unsolvable
+        return (state.status != Status.MAX_ITERATIONS) | (state.iteration >= self.max_iterations)
 
     def postprocess(self, state: LMState) -> Solution:
         """Pad the cost history past the last step with the final cost."""
         steps = jnp.arange(self.max_iterations + 1)
         history = jnp.where(steps <= state.iteration, state.cost_history, state.cost)
-        return Solution(state.x, state.cost, history, state.iteration, state.converged, state.status)
+        return Solution(state.x, state.cost, history, state.iteration, state.status)
 
     def run(self, problem: StructuredProblem, x0: Variables, data: ProblemData,
             differentiable: bool = False) -> Solution:

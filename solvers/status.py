@@ -1,17 +1,28 @@
-"""Termination status of a solve, reported as data (an ``int32`` in the result).
+"""Termination status of a solve, reported as data.
 
-* ``CONVERGED``: the tolerance test was met (relative cost decrease of an accepted step
-  at most ``rtol``, or cost at most ``atol``).
-* ``MAX_ITERATIONS``: the iteration budget ran out before the tolerance test was met
-  (the normal outcome of fixed-iteration mode when ``rtol = 0``).
-* ``NONFINITE``: the initial cost was not finite; the initial point is returned.
-* ``NO_DATA``: every site weight is zero; nothing is observable and the initial point is
-  returned.
+Inside ``jit`` a status is an ``int32`` array (one per problem under ``vmap``) holding a
+:class:`Status` code; on the host ``Status(int(code))`` names it, ``.message`` says what
+it means and ``.name.lower()`` (``"converged"``, ``"max_iterations"``, ``"nonfinite"``,
+``"no_data"``) is its name in written results.
 """
 
-CONVERGED = 0
-MAX_ITERATIONS = 1
-NONFINITE = 2
-NO_DATA = 3
+from __future__ import annotations
 
-NAMES = {CONVERGED: "converged", MAX_ITERATIONS: "max_iterations", NONFINITE: "nonfinite", NO_DATA: "no_data"}
+import enum
+
+
+class Status(enum.IntEnum):
+    """How a solve ended; each member carries a ``message``."""
+
+    CONVERGED = 0, ("the tolerance test was met (relative cost decrease of an accepted step at most rtol, "
+                    "cost at most atol, or a step below xtol)")
+    MAX_ITERATIONS = 1, ("the iteration budget ran out before the tolerance test was met (the normal outcome of "
+                         "fixed-iteration mode)")
+    NONFINITE = 2, "the initial cost was not finite; the initial point is returned"
+    NO_DATA = 3, "every site weight is zero; nothing is observable and the initial point is returned"
+
+    def __new__(cls, code: int, message: str):
+        member = int.__new__(cls, code)
+        member._value_ = code
+        member.message = message
+        return member

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import structured_toy
-from solvers import Implicit, LevenbergMarquardt, Unrolled, solve, status, tangent_gradient
+from solvers import Implicit, LevenbergMarquardt, Status, Unrolled, solve, tangent_gradient
 from solvers.lie import se3_log
 
 TIGHT = LevenbergMarquardt(max_iterations=60, mode="tolerance", rtol=0.0, xtol=1e-13)
@@ -37,7 +37,7 @@ def perturbed(data, s):
 def test_converges_to_a_stationary_point(x64):
     x_true, x0, data = structured_toy.make()
     solution = run(x0, data, TIGHT, Implicit())
-    assert int(solution.status) == status.CONVERGED and bool(solution.converged)
+    assert int(solution.status) == Status.CONVERGED
     g_p, g_d = tangent_gradient(structured_toy.PROBLEM, solution.x, data)
     scale = float(jnp.max(jnp.abs(tangent_gradient(structured_toy.PROBLEM, x0, data)[0])))
     assert float(jnp.max(jnp.abs(g_p))) < 1e-9 * scale
@@ -108,6 +108,13 @@ def test_all_zero_weights_report_no_data(x64):
     _, x0, data = structured_toy.make()
     empty = data._replace(weights=tuple(jnp.zeros_like(w) for w in data.weights))
     solution = run(x0, empty, LevenbergMarquardt(max_iterations=3), Implicit())
-    assert int(solution.status) == status.NO_DATA and not bool(solution.converged)
+    assert int(solution.status) == Status.NO_DATA
     np.testing.assert_array_equal(solution.x.globals.pose, x0.globals.pose)
     np.testing.assert_array_equal(solution.x.locals[0], x0.locals[0])
+
+
+def test_status_codes_name_the_outcome():
+    names = [(int(code), code.name.lower()) for code in Status]
+    assert names == [(0, "converged"), (1, "max_iterations"), (2, "nonfinite"), (3, "no_data")]
+    assert Status(int(jnp.asarray(Status.NO_DATA, jnp.int32))) is Status.NO_DATA
+    assert Status.NONFINITE.message.startswith("the initial cost was not finite")

@@ -11,7 +11,7 @@ import optimistix as optx
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from solvers import GlobalParams, ProblemData, Variables, damp, gauss_newton_system, newton_step, status
+from solvers import GlobalParams, ProblemData, Status, Variables, damp, gauss_newton_system, newton_step
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_exp, se3_inverse, so3_log
 
@@ -72,7 +72,7 @@ UNROLLED = WBAConfig(iterations=20, damping="gauss_newton", adjoint="unrolled")
 def test_noise_free_recovery(x64):
     s = scene(**SMALL)
     result = run(s, CONVERGE)
-    assert int(result.status) == status.CONVERGED and bool(result.parallax_ok)
+    assert int(result.status) == Status.CONVERGED and bool(result.parallax_ok)
     assert rotation_error(result.T, s["T"]) < 1e-4
     assert direction_error(result.T, s["T"]) < 1e-3
     np.testing.assert_allclose(jnp.linalg.norm(result.T[:3, 3]), 1.0, rtol=1e-12)
@@ -125,7 +125,7 @@ def test_closed_form_equals_autodiff_and_schur_equals_dense(x64):
 def test_converged_solution_equals_optimistix(x64):
     s = scene(**SMALL, noise=0.3)
     ours = run(s, CONVERGE)
-    assert int(ours.status) == status.CONVERGED
+    assert int(ours.status) == Status.CONVERGED
     problem, _, data = linear_problem(s, ours.T, ours.depth_r, ours.depth_s, "autodiff")
     data = data._replace(prior=gauge_strength(s["weight_r"], s["weight_s"], s["K"], s["K"], CONVERGE))
     T0 = s["T_init"].at[:3, 3].divide(jnp.linalg.norm(s["T_init"][:3, 3]))
@@ -212,7 +212,7 @@ def test_all_zero_weights_return_initial_pose_and_flag():
     zeros = jnp.zeros_like(s["weight_r"])
     result = run(s, DEFAULT, weight_r=zeros, weight_s=zeros)
     assert finite(result)
-    assert int(result.status) == status.NO_DATA and not bool(result.converged) and not bool(result.parallax_ok)
+    assert int(result.status) == Status.NO_DATA and not bool(result.parallax_ok)
     T0 = s["T_init"].at[:3, 3].divide(jnp.linalg.norm(s["T_init"][:3, 3]))
     np.testing.assert_allclose(result.T, T0, atol=1e-6)
     np.testing.assert_array_equal(result.depth_r, 1.0)
@@ -288,7 +288,7 @@ def test_cpu_compiler_options_keep_results_and_robustness():
     np.testing.assert_allclose(with_nan.T, zeroed.T, atol=1e-6)
     zeros = jnp.zeros_like(s["weight_r"])
     empty = fast_solve(s["T_init"], s["flow_r"], s["flow_s"], zeros, zeros, s["K"])
-    assert finite(empty) and int(empty.status) == status.NO_DATA
+    assert finite(empty) and int(empty.status) == Status.NO_DATA
     nested = jax.jit(fast_solve)(s["T_init"], s["flow_r"], s["flow_s"], s["weight_r"], s["weight_s"], s["K"])
     np.testing.assert_allclose(nested.T, plain.T, atol=1e-6)  # inside jit: compiled without the options
 

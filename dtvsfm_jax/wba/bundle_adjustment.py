@@ -33,7 +33,7 @@ negative, gets weight 0 (its target is replaced by its pixel). Points behind the
 destination camera (``z <= min_depth``) contribute nothing (zero residual). Depths start
 from ``depth_init`` (default ones); non-finite initial depths become 1, and all depths are
 clamped at ``min_depth``. If every weight is zero the initial pose (with ``|t| = 1``) and
-initial depths are returned with ``status = NO_DATA`` and ``converged = False``.
+initial depths are returned with ``status = Status.NO_DATA``.
 
 Two linearisations of the same objective are available (``WBAConfig.jacobian``): the
 closed-form structure-of-arrays blocks of :mod:`dtvsfm_jax.wba.closed_form` (default,
@@ -52,8 +52,8 @@ from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_poin
 from dtvsfm_jax.wba.closed_form import (Direction, direction_blocks, direction_cost, direction_depth_step,
                                         direction_max_H_dd, direction_reduced, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
-from solvers import (ArrowheadSystem, GlobalParams, ProblemData, StructuredProblem, Variables, global_damping,
-                     local_floor, solve, solve_reduced, status)
+from solvers import (ArrowheadSystem, GlobalParams, ProblemData, Status, StructuredProblem, Variables, global_damping,
+                     local_floor, solve, solve_reduced)
 from solvers.lie import se3_inverse
 
 
@@ -62,7 +62,7 @@ class WBAResult(NamedTuple):
 
     ``T`` (4, 4) with ``|t| = 1`` and depths in the same unit; ``cost`` and
     ``cost_history`` (iterations + 1,) of the objective in the solver's scale;
-    ``status`` as in :mod:`solvers.status`; ``parallax_ok`` False where the translation
+    ``status`` an ``int32`` :class:`solvers.Status` code; ``parallax_ok`` False where the translation
     (hence depth and its scale) is not observable.
     """
 
@@ -72,7 +72,6 @@ class WBAResult(NamedTuple):
     cost: jnp.ndarray
     cost_history: jnp.ndarray
     iterations: jnp.ndarray
-    converged: jnp.ndarray
     status: jnp.ndarray
     parallax_ok: jnp.ndarray
 
@@ -262,14 +261,14 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
                        shared=((K_r, K_s), (K_s, K_r)), prior=gauge_strength(sites_r[1], sites_s[1], K_r, K_s, config))
     x0 = Variables(GlobalParams(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
     solution = solve(wba_problem(config), x0, data, config.solver(), config.differentiation())
-    no_data = solution.status == status.NO_DATA
+    no_data = solution.status == Status.NO_DATA
     x = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), x0, solution.x)
     T, (depth_r, depth_s) = _with_unit_translation(x.globals.pose, x.locals)
     forward = Direction(T=jax.lax.stop_gradient(T), K_a=K_r, K_b=K_s, sites=sites_r[0], weights=sites_r[1],
                         depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
-    return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations,
-                     solution.converged, solution.status, parallax)
+    return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations, solution.status,
+                     parallax)
 
 
 def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, depth_r_init=None,
