@@ -29,7 +29,7 @@ get zero weight (as in the reference, whose residual is zero there).
 
 Fused Schur reduction. With ``J`` the site's 2x6 pose Jacobian, ``j`` its depth column
 (2,), ``H_dd = w |j|^2`` and ``H_dd~ = H_dd + lambda max(H_dd, 0) + floor_d`` (its damping,
-:func:`solvers.arrowhead.damp_local`), the site's share of the reduced system is::
+:func:`solvers.damp_local`), the site's share of the reduced system is::
 
     S_i = J^T M J,   b_i = -J^T M e,   M = w I - (w^2 / H_dd~) j j^T        (2x2)
 
