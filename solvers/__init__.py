@@ -12,7 +12,8 @@ Imports only JAX; nothing from :mod:`dtvsfm_jax`. The public names are re-export
   (the pieces a problem's closed-form fast path reuses).
 * :mod:`solvers.levenberg_marquardt`: :class:`LevenbergMarquardt`, the iteration (fixed or
   tolerance mode), and its :class:`Solution`.
-* :mod:`solvers.adjoints`: :class:`Unrolled` and :class:`Implicit` differentiation.
+* :mod:`solvers.adjoints`: :class:`Unrolled` and :class:`Implicit` differentiation, each an
+  :class:`AbstractAdjoint` that runs the loop the way its derivatives need.
 * :mod:`solvers.least_squares`: :func:`solve` ``(problem, x0, data, solver, adjoint)``.
 * :mod:`solvers.status`: :class:`Status`, how a solve ended (an ``int32`` code inside ``jit``).
 
@@ -21,7 +22,7 @@ and :mod:`solvers.compilation` (XLA compiler options for programs containing the
 and a ``jit`` that applies them).
 """
 
-from solvers.adjoints import Implicit, Unrolled
+from solvers.adjoints import AbstractAdjoint, Implicit, Unrolled
 from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
                                solve_arrowhead, solve_reduced)
 from solvers.global_params import GlobalParams, num_global, retract_globals
@@ -32,6 +33,7 @@ from solvers.structured_problem import (ProblemData, StructuredProblem, Variable
                                         tangent_cost, tangent_gradient)
 
 __all__ = [
+    "AbstractAdjoint",
     "ArrowheadSystem",
     "GlobalParams",
     "Implicit",

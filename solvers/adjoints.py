@@ -1,5 +1,10 @@
 """How a solve is differentiated, chosen separately from how it is solved.
 
+An adjoint is an :class:`AbstractAdjoint`; its ``apply(solver, problem, x0, data)`` runs
+the solver's loop in the way its derivatives need and returns the :class:`Solution`
+whose ``x`` carries them (optimistix's ``adjoint.apply``). :func:`solvers.solve` only
+dispatches to it. The two adjoints:
+
 * :class:`Unrolled`: reverse-mode differentiation through every iteration of the loop
   (the derivative of what was computed, converged or not; also with respect to the
   initial point). Iterating past convergence makes it tend to the implicit derivative
@@ -31,6 +36,7 @@
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
 
@@ -39,17 +45,32 @@ import jax.numpy as jnp
 
 from solvers.arrowhead import damp, solve_arrowhead
 from solvers.global_params import num_global, retract_globals
+from solvers.levenberg_marquardt import LevenbergMarquardt, Solution
 from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system,
                                         gauss_newton_system, tangent_gradient)
 
 
+class AbstractAdjoint(abc.ABC):
+    """How :func:`solvers.solve` runs a solver and differentiates ``solution.x``."""
+
+    @abc.abstractmethod
+    def apply(self, solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables,
+              data: ProblemData) -> Solution:
+        """Minimise ``problem`` from ``x0`` with ``solver``; ``solution.x`` has this adjoint's derivatives."""
+
+
 @dataclasses.dataclass(frozen=True)
-class Unrolled:
+class Unrolled(AbstractAdjoint):
     """Backpropagate through the iterations."""
 
+    def apply(self, solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables,
+              data: ProblemData) -> Solution:
+        """The solver's loop as a reverse-differentiable scan."""
+        return solver.run(problem, x0, data, differentiable=True)
+
 
 @dataclasses.dataclass(frozen=True)
-class Implicit:
+class Implicit(AbstractAdjoint):
     """Implicit function theorem at the solution; ``hessian`` is "exact" or "gauss_newton"."""
 
     hessian: str = "exact"
@@ -58,18 +79,27 @@ class Implicit:
         if self.hessian not in ("exact", "gauss_newton"):
             raise ValueError(f"hessian must be 'exact' or 'gauss_newton', got {self.hessian!r}")
 
+    def apply(self, solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables,
+              data: ProblemData) -> Solution:
+        """The loop without derivatives, then the identity on ``x*`` whose VJP is the implicit one."""
+        solution = solver.run(problem, jax.lax.stop_gradient(x0), jax.lax.stop_gradient(data))
+        solution = jax.tree_util.tree_map(jax.lax.stop_gradient, solution)
+        return solution._replace(x=_implicit_solution(problem, self, solution.x, data))
+
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _implicit_solution(problem: StructuredProblem, adjoint: Implicit, x_star: Variables, data: ProblemData):
+def _implicit_solution(problem: StructuredProblem, adjoint: Implicit, x_star: Variables,
+                       data: ProblemData) -> Variables:
     """Identity on ``x_star`` whose VJP with respect to ``data`` is the implicit one above."""
     return x_star
 
 
-def _implicit_fwd(problem, adjoint, x_star, data):
+def _implicit_fwd(problem: StructuredProblem, adjoint: Implicit, x_star: Variables, data: ProblemData):
     return x_star, (x_star, data)
 
 
-def _implicit_bwd(problem, adjoint, residuals, x_bar):
+def _implicit_bwd(problem: StructuredProblem, adjoint: Implicit, residuals: tuple[Variables, ProblemData],
+                  x_bar: Variables) -> tuple[Variables, ProblemData]:
     x_star, data = residuals
     dtype = x_star.globals.pose.dtype
     dp0 = jnp.zeros(num_global(x_star.globals), dtype)

@@ -55,11 +55,11 @@ class ArrowheadSystem(NamedTuple):
     ``H_pd``, ``H_dd`` and ``g_d`` are tuples with one entry per site group.
     """
 
-    H_pp: jnp.ndarray  # (P, P)
-    H_pd: tuple  # of (P, N_g)
-    H_dd: tuple  # of (N_g,)
-    g_p: jnp.ndarray  # (P,)
-    g_d: tuple  # of (N_g,)
+    H_pp: jax.Array  # (P, P)
+    H_pd: tuple[jax.Array, ...]  # of (P, N_g)
+    H_dd: tuple[jax.Array, ...]  # of (N_g,)
+    g_p: jax.Array  # (P,)
+    g_d: tuple[jax.Array, ...]  # of (N_g,)
 
 
 def _relative_floor(dtype) -> float:
@@ -67,31 +67,32 @@ def _relative_floor(dtype) -> float:
     return 1e2 * float(jnp.finfo(dtype).eps)
 
 
-def global_damping(diag_pp, damping):
-    """``lambda * max(diag(H_pp), floor_p)``, the diagonal added to ``H_pp``."""
+def global_damping(diag_pp: jax.Array, damping: jax.Array) -> jax.Array:
+    """``lambda * max(diag(H_pp), floor_p)`` ``(P,)``, the diagonal added to ``H_pp``, from ``diag(H_pp)`` ``(P,)``."""
     floor_p = _relative_floor(diag_pp.dtype) * jnp.maximum(jnp.mean(diag_pp), jnp.finfo(diag_pp.dtype).tiny)
     return damping * jnp.maximum(diag_pp, floor_p)
 
 
-def local_floor(H_dd_max):
-    """``floor_d = rho * max(max_i H_dd[i], tiny)``."""
+def local_floor(H_dd_max: jax.Array) -> jax.Array:
+    """``floor_d = rho * max(max_i H_dd[i], tiny)`` (a scalar) from ``max_i H_dd[i]`` over every group."""
     return _relative_floor(H_dd_max.dtype) * jnp.maximum(H_dd_max, jnp.finfo(H_dd_max.dtype).tiny)
 
 
-def damp_local(H_dd, damping, floor_d):
-    """``H_dd~ = H_dd + lambda * max(H_dd, 0) + floor_d``."""
+def damp_local(H_dd: jax.Array, damping: jax.Array, floor_d: jax.Array) -> jax.Array:
+    """``H_dd~ = H_dd + lambda * max(H_dd, 0) + floor_d``, ``(N_g,)``."""
     return H_dd + damping * jnp.maximum(H_dd, 0.0) + floor_d
 
 
-def damp(system: ArrowheadSystem, damping) -> ArrowheadSystem:
+def damp(system: ArrowheadSystem, damping: jax.Array) -> ArrowheadSystem:
     """The damped system ``(H_pp~, H_pd, H_dd~)`` of the module docstring (same gradient)."""
     H_pp = system.H_pp + jnp.diag(global_damping(jnp.diagonal(system.H_pp), damping))
     floor_d = local_floor(jnp.max(jnp.stack([jnp.max(h, initial=0.0) for h in system.H_dd])))
     return system._replace(H_pp=H_pp, H_dd=tuple(damp_local(h, damping, floor_d) for h in system.H_dd))
 
 
-def _schur_complement(system: ArrowheadSystem, x_p, x_d):
-    """``(S, b)`` of the module docstring for the right-hand side ``(x_p, x_d)``."""
+def _schur_complement(system: ArrowheadSystem, x_p: jax.Array,
+                      x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
+    """``(S (P, P), b (P,))`` of the module docstring for the right-hand side ``(x_p, x_d)``."""
     S = system.H_pp
     b = x_p
     for H_pd, H_dd, x in zip(system.H_pd, system.H_dd, x_d):
@@ -101,8 +102,8 @@ def _schur_complement(system: ArrowheadSystem, x_p, x_d):
     return S, b
 
 
-def solve_reduced(S, b):
-    """``dp`` with ``S dp = b``, solved after diagonal scaling (module docstring)."""
+def solve_reduced(S: jax.Array, b: jax.Array) -> jax.Array:
+    """``dp`` ``(P,)`` with ``S dp = b`` (``S`` ``(P, P)``), solved after diagonal scaling (module docstring)."""
     rho = _relative_floor(S.dtype)
     diag = jnp.diagonal(S)
     diag = jnp.maximum(diag, rho * jnp.maximum(jnp.max(diag), jnp.finfo(S.dtype).tiny))
@@ -111,13 +112,14 @@ def solve_reduced(S, b):
     return D * jnp.linalg.solve(S_scaled, D * b)
 
 
-def _back_substitute(system: ArrowheadSystem, dp, x_d):
+def _back_substitute(system: ArrowheadSystem, dp: jax.Array, x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
     """``dd_i = (x_d[i] - H_pd[:, i]^T dp) / H_dd[i]`` for every group."""
     return tuple((x - dp @ H_pd) / H_dd for H_pd, H_dd, x in zip(system.H_pd, system.H_dd, x_d))
 
 
-def solve_arrowhead(system: ArrowheadSystem, x_p, x_d):
-    """Solve the arrowhead system for the right-hand side ``(x_p, x_d)`` by Schur reduction.
+def solve_arrowhead(system: ArrowheadSystem, x_p: jax.Array,
+                    x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    """Solve the arrowhead system for the right-hand side ``(x_p (P,), x_d tuple of (N_g,))`` by Schur reduction.
 
     ``system`` is used as given (damp it first with :func:`damp` where needed).
     Returns ``(dp (P,), dd tuple of (N_g,))``.
@@ -127,7 +129,7 @@ def solve_arrowhead(system: ArrowheadSystem, x_p, x_d):
     return dp, _back_substitute(system, dp, x_d)
 
 
-def newton_step(system: ArrowheadSystem, damping):
-    """The damped (Gauss-)Newton step: ``H~ [dp; dd] = -[g_p; g_d]``."""
+def newton_step(system: ArrowheadSystem, damping: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    """The damped (Gauss-)Newton step ``(dp (P,), dd tuple of (N_g,))``: ``H~ [dp; dd] = -[g_p; g_d]``."""
     damped = damp(system, damping)
     return solve_arrowhead(damped, -system.g_p, tuple(-g for g in system.g_d))

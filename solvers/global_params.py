@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
+import jax
 
 from solvers.lie import se3_exp
 
@@ -23,8 +23,8 @@ POSE_DIM = 6
 class GlobalParams(NamedTuple):
     """A pose ``(4, 4)`` on SE(3) and extra Euclidean globals ``(k,)``."""
 
-    pose: jnp.ndarray
-    extra: jnp.ndarray
+    pose: jax.Array  # (4, 4)
+    extra: jax.Array  # (k,)
 
 
 def num_global(params: GlobalParams) -> int:
@@ -32,6 +32,6 @@ def num_global(params: GlobalParams) -> int:
     return POSE_DIM + params.extra.shape[-1]
 
 
-def retract_globals(params: GlobalParams, dp: jnp.ndarray) -> GlobalParams:
+def retract_globals(params: GlobalParams, dp: jax.Array) -> GlobalParams:
     """``(exp(dp[:6]) @ pose, extra + dp[6:])``."""
     return GlobalParams(se3_exp(dp[:POSE_DIM]) @ params.pose, params.extra + dp[POSE_DIM:])

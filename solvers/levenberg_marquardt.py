@@ -40,21 +40,21 @@ class LMState(NamedTuple):
     """Immutable iteration state."""
 
     x: Variables
-    cost: jnp.ndarray
-    damping: jnp.ndarray
-    iteration: jnp.ndarray  # int32, steps taken
-    cost_history: jnp.ndarray  # (max_iterations + 1,), entry k = cost after step k
-    status: jnp.ndarray  # int32, a Status code
+    cost: jax.Array  # f(x), a scalar
+    damping: jax.Array  # lambda, a scalar
+    iteration: jax.Array  # int32, steps taken
+    cost_history: jax.Array  # (max_iterations + 1,), entry k = cost after step k
+    status: jax.Array  # int32, a Status code
 
 
 class Solution(NamedTuple):
     """What a solve returns (all arrays; ``status`` an ``int32`` :class:`Status` code)."""
 
     x: Variables
-    cost: jnp.ndarray
-    cost_history: jnp.ndarray
-    iterations: jnp.ndarray
-    status: jnp.ndarray
+    cost: jax.Array  # f(x), a scalar
+    cost_history: jax.Array  # (max_iterations + 1,), entry k = cost after step k (the last repeated)
+    iterations: jax.Array  # int32, steps taken
+    status: jax.Array  # int32, a Status code
 
 
 def _select(pred, a, b):
@@ -145,8 +145,8 @@ class LevenbergMarquardt:
             status=jnp.where(met, Status.CONVERGED, state.status).astype(jnp.int32),
         )
 
-    def terminate(self, state: LMState):
-        """True once converged, after ``max_iterations`` steps, or when nothing can be solved."""
+    def terminate(self, state: LMState) -> jax.Array:
+        """True (a bool scalar) once converged, after ``max_iterations`` steps, or when nothing can be solved."""
         return (state.status != Status.MAX_ITERATIONS) | (state.iteration >= self.max_iterations)
 
     def postprocess(self, state: LMState) -> Solution:

@@ -37,6 +37,7 @@ Everything is jit, vmap and grad safe, in float32 and float64.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -49,7 +50,7 @@ def _taylor_threshold(dtype) -> float:
     return 0.1 if jnp.finfo(dtype).bits <= 32 else 1e-3
 
 
-def _coefficients(theta2: jnp.ndarray):
+def _coefficients(theta2: jax.Array):
     """``(A, B, C, D)`` of the module docstring as functions of ``theta^2``, NaN-safe."""
     small = theta2 < _taylor_threshold(theta2.dtype)
     t2 = jnp.where(small, jnp.ones_like(theta2), theta2)  # safe theta^2 for the closed form
@@ -69,7 +70,7 @@ def _coefficients(theta2: jnp.ndarray):
     return pick(series_a, closed_a), pick(series_b, closed_b), pick(series_c, closed_c), pick(series_d, closed_d)
 
 
-def _se3_q_coefficients(theta2: jnp.ndarray):
+def _se3_q_coefficients(theta2: jax.Array):
     """Coefficients of Barfoot's ``Q(v, w)`` block, NaN-safe.
 
     ``c1 = (theta - sin)/theta^3``, ``c2 = (theta^2/2 + cos - 1)/theta^4``,
@@ -94,7 +95,7 @@ def _se3_q_coefficients(theta2: jnp.ndarray):
 # ----------------------------------------------------------------------------- SO(3)
 
 
-def so3_hat(w: jnp.ndarray) -> jnp.ndarray:
+def so3_hat(w: jax.Array) -> jax.Array:
     """Skew-symmetric matrix ``(..., 3, 3)`` of ``w`` ``(..., 3)``: ``hat(w) x = w x x``."""
     wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
     zero = jnp.zeros_like(wx)
@@ -108,37 +109,39 @@ def so3_hat(w: jnp.ndarray) -> jnp.ndarray:
     )
 
 
-def so3_vee(W: jnp.ndarray) -> jnp.ndarray:
+def so3_vee(W: jax.Array) -> jax.Array:
     """Inverse of :func:`so3_hat` (uses the antisymmetric part of ``W``)."""
-    return 0.5 * jnp.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+    return 0.5 * jnp.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]],
+                           axis=-1)
 
 
-def _theta2(w):
+def _theta2(w: jax.Array) -> jax.Array:
+    """``|w|^2`` as ``(..., 1, 1)``, to scale ``(..., 3, 3)`` matrices."""
     return jnp.sum(w * w, axis=-1)[..., None, None]
 
 
-def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
+def so3_exp(w: jax.Array) -> jax.Array:
     """Rotation matrix ``exp(hat(w)) = I + A W + B W^2`` (Rodrigues)."""
     a, b, _, _ = _coefficients(_theta2(w))
     W = so3_hat(w)
     return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
 
 
-def so3_left_jacobian(w: jnp.ndarray) -> jnp.ndarray:
+def so3_left_jacobian(w: jax.Array) -> jax.Array:
     """Left Jacobian ``J_l(w) = I + B W + C W^2`` of SO(3)."""
     _, b, c, _ = _coefficients(_theta2(w))
     W = so3_hat(w)
     return jnp.eye(3, dtype=w.dtype) + b * W + c * (W @ W)
 
 
-def so3_left_jacobian_inverse(w: jnp.ndarray) -> jnp.ndarray:
+def so3_left_jacobian_inverse(w: jax.Array) -> jax.Array:
     """Inverse left Jacobian ``J_l(w)^{-1} = I - W/2 + D W^2`` (valid for ``|w| < 2 pi``)."""
     _, _, _, d = _coefficients(_theta2(w))
     W = so3_hat(w)
     return jnp.eye(3, dtype=w.dtype) - 0.5 * W + d * (W @ W)
 
 
-def rotation_to_quaternion(R: jnp.ndarray) -> jnp.ndarray:
+def rotation_to_quaternion(R: jax.Array) -> jax.Array:
     """Unit quaternion ``(qw, qx, qy, qz)`` of a rotation matrix, by Shepperd's rule.
 
     Of the four algebraically equivalent extractions, the one whose square root has the
@@ -170,7 +173,7 @@ def rotation_to_quaternion(R: jnp.ndarray) -> jnp.ndarray:
     return jnp.sum(jnp.where(one_hot, candidates, 0.0), axis=-2)
 
 
-def so3_log(R: jnp.ndarray) -> jnp.ndarray:
+def so3_log(R: jax.Array) -> jax.Array:
     """Rotation vector ``w`` with ``exp(hat(w)) = R`` and ``|w| <= pi``.
 
     Through the quaternion ``q = (c, s u)`` with ``c >= 0``: ``theta = 2 atan2(|s u|, c)``,
@@ -192,14 +195,14 @@ def so3_log(R: jnp.ndarray) -> jnp.ndarray:
 # ----------------------------------------------------------------------------- SE(3)
 
 
-def se3_from_rotation_translation(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
+def se3_from_rotation_translation(R: jax.Array, t: jax.Array) -> jax.Array:
     """The 4x4 matrix ``[[R, t], [0, 1]]``."""
     top = jnp.concatenate([R, t[..., :, None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], dtype=R.dtype), top.shape[:-2] + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def se3_exp(xi: jnp.ndarray) -> jnp.ndarray:
+def se3_exp(xi: jax.Array) -> jax.Array:
     """``exp`` of ``xi = (v, w)``: ``[[exp(w), J_l(w) v], [0, 1]]``."""
     v, w = xi[..., :3], xi[..., 3:]
     a, b, c, _ = _coefficients(_theta2(w))
@@ -211,30 +214,30 @@ def se3_exp(xi: jnp.ndarray) -> jnp.ndarray:
     return se3_from_rotation_translation(R, t)
 
 
-def se3_log(T: jnp.ndarray) -> jnp.ndarray:
+def se3_log(T: jax.Array) -> jax.Array:
     """``xi = (v, w)`` with ``se3_exp(xi) = T``: ``w = log(R)``, ``v = J_l(w)^{-1} t``."""
     w = so3_log(T[..., :3, :3])
     v = (so3_left_jacobian_inverse(w) @ T[..., :3, 3:4])[..., 0]
     return jnp.concatenate([v, w], axis=-1)
 
 
-def se3_compose(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
+def se3_compose(A: jax.Array, B: jax.Array) -> jax.Array:
     """``A B``: first apply ``B``, then ``A``."""
     return A @ B
 
 
-def se3_inverse(T: jnp.ndarray) -> jnp.ndarray:
+def se3_inverse(T: jax.Array) -> jax.Array:
     """``T^{-1} = [[R^T, -R^T t], [0, 1]]`` (exact, no matrix inversion)."""
     Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
     return se3_from_rotation_translation(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
 
 
-def se3_act(T: jnp.ndarray, points: jnp.ndarray) -> jnp.ndarray:
+def se3_act(T: jax.Array, points: jax.Array) -> jax.Array:
     """``R X + t`` for points ``(..., 3)``; ``T`` broadcasts against the points' batch axes."""
     return (T[..., :3, :3] @ points[..., :, None])[..., 0] + T[..., :3, 3]
 
 
-def se3_adjoint(T: jnp.ndarray) -> jnp.ndarray:
+def se3_adjoint(T: jax.Array) -> jax.Array:
     """6x6 adjoint for the ``(v, w)`` order: ``[[R, hat(t) R], [0, R]]``.
 
     It satisfies ``T exp(xi) T^{-1} = exp(Ad(T) xi)``.
@@ -245,7 +248,7 @@ def se3_adjoint(T: jnp.ndarray) -> jnp.ndarray:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def se3_left_jacobian(xi: jnp.ndarray) -> jnp.ndarray:
+def se3_left_jacobian(xi: jax.Array) -> jax.Array:
     """6x6 left Jacobian of SE(3) for ``xi = (v, w)``: ``[[J_l(w), Q(v, w)], [0, J_l(w)]]``.
 
     ``Q = V/2 + c1 (W V + V W + W V W) + c2 (W^2 V + V W^2 - 3 W V W)

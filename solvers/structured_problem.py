@@ -46,7 +46,7 @@ class Variables(NamedTuple):
     """The unknowns: ``globals`` (:class:`GlobalParams`), ``locals`` (tuple of ``(N_g,)``)."""
 
     globals: GlobalParams
-    locals: tuple
+    locals: tuple[jax.Array, ...]
 
 
 class ProblemData(NamedTuple):
@@ -56,9 +56,9 @@ class ProblemData(NamedTuple):
     ``prior`` is passed to ``prior_fn``.
     """
 
-    sites: tuple
-    weights: tuple
-    shared: tuple
+    sites: tuple[Any, ...]  # per group: a pytree of arrays with leading axis N_g
+    weights: tuple[jax.Array, ...]  # per group: (N_g,)
+    shared: tuple[Any, ...]  # per group: a pytree of arrays
     prior: Any = None
 
 
@@ -83,39 +83,41 @@ class StructuredProblem:
         :func:`solvers.arrowhead.newton_step` of :func:`gauss_newton_system`.
     """
 
-    residual_fns: tuple
+    residual_fns: tuple[Callable, ...]
     prior_fn: Callable | None = None
     local_lower_bound: float | None = None
     linearize_fn: Callable | None = None
     cost_fn: Callable | None = None
     damped_step_fn: Callable | None = None
 
-    def retract(self, x: Variables, dp, dd) -> Variables:
-        """``x (+) (dp, dd)``."""
+    def retract(self, x: Variables, dp: jax.Array, dd: tuple[jax.Array, ...]) -> Variables:
+        """``x (+) (dp, dd)`` for ``dp`` ``(P,)`` and ``dd`` a tuple of ``(N_g,)``."""
         locals_ = tuple(d + delta for d, delta in zip(x.locals, dd))
         if self.local_lower_bound is not None:
             locals_ = tuple(jnp.maximum(d, jnp.asarray(self.local_lower_bound, d.dtype)) for d in locals_)
         return Variables(retract_globals(x.globals, dp), locals_)
 
-    def cost(self, x: Variables, data: ProblemData):
-        """``f(x)``, by ``cost_fn`` where the problem supplies one."""
+    def cost(self, x: Variables, data: ProblemData) -> jax.Array:
+        """``f(x)`` (a scalar), by ``cost_fn`` where the problem supplies one."""
         if self.cost_fn is not None:
             return self.cost_fn(x, data)
         return _reference_cost(self, x, data)
 
-    def damped_step(self, x: Variables, data: ProblemData, damping):
-        """The damped Gauss-Newton step ``(dp, dd)`` at ``x`` (fused where the problem has it)."""
+    def damped_step(self, x: Variables, data: ProblemData,
+                    damping: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+        """The damped Gauss-Newton step ``(dp (P,), dd tuple of (N_g,))`` at ``x`` (fused where the problem has it)."""
         if self.damped_step_fn is not None:
             return self.damped_step_fn(x, data, damping)
         system, _ = gauss_newton_system(self, x, data)
         return newton_step(system, damping)
 
 
-def _group_residuals(fn, globals_, locals_, sites, shared):
+def _group_residuals(fn: Callable, globals_: GlobalParams, locals_: jax.Array, sites, shared) -> jax.Array:
+    """The residuals ``(N_g, m)`` of one group, ``fn`` vmapped over its sites."""
     return jax.vmap(fn, in_axes=(None, 0, 0, None))(globals_, locals_, sites, shared)
 
 
-def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData):
+def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData) -> jax.Array:
     """``f(x)`` from the residual functions."""
     total = jnp.zeros((), x.globals.pose.dtype)
     for fn, d, s, w, c in zip(problem.residual_fns, x.locals, data.sites, data.weights, data.shared):
@@ -127,21 +129,24 @@ def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData)
     return total
 
 
-def tangent_cost(problem: StructuredProblem, x: Variables, data: ProblemData, dp, dd):
-    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart)."""
+def tangent_cost(problem: StructuredProblem, x: Variables, data: ProblemData, dp: jax.Array,
+                 dd: tuple[jax.Array, ...]) -> jax.Array:
+    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart); ``dp`` ``(P,)``, ``dd`` ``(N_g,)``."""
     moved = Variables(retract_globals(x.globals, dp), tuple(d + delta for d, delta in zip(x.locals, dd)))
     return _reference_cost(problem, moved, data)
 
 
-def tangent_gradient(problem: StructuredProblem, x: Variables, data: ProblemData):
-    """``(g_p, g_d) = grad F(0, 0)``: the Riemannian gradient of ``f`` at ``x``."""
+def tangent_gradient(problem: StructuredProblem, x: Variables,
+                     data: ProblemData) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    """``(g_p (P,), g_d tuple of (N_g,)) = grad F(0, 0)``: the Riemannian gradient of ``f`` at ``x``."""
     dtype = x.globals.pose.dtype
     dp0 = jnp.zeros(num_global(x.globals), dtype)
     dd0 = tuple(jnp.zeros_like(d) for d in x.locals)
     return jax.grad(lambda dp, dd: tangent_cost(problem, x, data, dp, dd), argnums=(0, 1))(dp0, dd0)
 
 
-def gauss_newton_system(problem: StructuredProblem, x: Variables, data: ProblemData):
+def gauss_newton_system(problem: StructuredProblem, x: Variables,
+                        data: ProblemData) -> tuple[ArrowheadSystem, jax.Array]:
     """The Gauss-Newton arrowhead system at ``x`` and ``f(x)``, by autodiff (reference)."""
     if problem.linearize_fn is not None:
         return problem.linearize_fn(x, data)
@@ -176,7 +181,7 @@ def gauss_newton_system(problem: StructuredProblem, x: Variables, data: ProblemD
     return ArrowheadSystem(H_pp, tuple(H_pd), tuple(H_dd), g_p, tuple(g_d)), total
 
 
-def exact_system(problem: StructuredProblem, x: Variables, data: ProblemData):
+def exact_system(problem: StructuredProblem, x: Variables, data: ProblemData) -> ArrowheadSystem:
     """The exact Hessian of ``F`` at 0 as an arrowhead system, and the gradient.
 
     With ``F`` separable in the locals, ``H_pd = d/d(dp) grad_dd F`` (forward mode over
