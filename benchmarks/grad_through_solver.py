@@ -53,8 +53,8 @@ from dtvsfm_jax.metrics.pose import pose_error  # noqa: E402
 from dtvsfm_jax.reweighting import ConfidenceReweighting  # noqa: E402
 from dtvsfm_jax.reweighting.structured_outliers import MovingObjectConfig, moving_object_pairs  # noqa: E402
 from dtvsfm_jax.reweighting.training import PairBatch, make_batch, make_train_step, reweighted_wba  # noqa: E402
-from dtvsfm_jax.wba import WBAConfig  # noqa: E402
-from solvers import Status  # noqa: E402
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig  # noqa: E402
+from solvers import Implicit, Status, Unrolled  # noqa: E402
 from solvers.compilation import jit as solver_jit  # noqa: E402
 from solvers.lie import so3_exp  # noqa: E402
 
@@ -152,7 +152,8 @@ def run(config: ExperimentConfig, json_path: Path) -> dict:
     params = model.init(jax.random.key(config.seed), train.features_r[:1])
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=config.final_lr_fraction)
     optimizer = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
-    implicit, unrolled = (WBAConfig(iterations=config.wba_iterations, adjoint=a) for a in ("implicit", "unrolled"))
+    wba_solver = dataclasses.replace(WBA_SOLVER, max_iterations=config.wba_iterations)
+    implicit, unrolled = (WBAConfig(solver=wba_solver, adjoint=a) for a in (Implicit(), Unrolled()))
     solve = solver_jit(lambda p, b: reweighted_wba(model, p, b, implicit))
     evaluate = lambda p, b: solve(p, b).T  # noqa: E731
     converged = lambda p, b: float(np.mean(np.asarray(solve(p, b).status) == Status.CONVERGED))  # noqa: E731

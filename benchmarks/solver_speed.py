@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import resource
 import sys
@@ -54,12 +55,14 @@ import scipy.optimize
 import scipy.sparse
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
-from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba_dense, wba_problem
-from solvers import GlobalParams
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba_dense, wba_problem
+from solvers import GlobalParams, Implicit, Unrolled
 from solvers.compilation import compiler_options
 from solvers.lie import se3_exp, se3_inverse
 
 ITERATIONS = 10
+#: The adjoints of the backward rows, by the name the JSON reports.
+ADJOINTS = {"implicit": Implicit(), "unrolled": Unrolled()}
 
 
 def peak_rss_mb() -> float:
@@ -161,7 +164,7 @@ def run_ours(pair, batch, repeats, options=None, iterations=ITERATIONS):
     """Our solver; ``options`` are the XLA compiler options (default: :mod:`solvers.compilation`'s)."""
     height, width = pair["flow_r"].shape[:2]
     options = compiler_options() if options is None else options
-    call = wba_call(WBAConfig(iterations=iterations))
+    call = wba_call(WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=iterations)))
     if batch == 1:
         fn, args = jax.jit(call, compiler_options=options), pair_args(pair)
     else:
@@ -314,7 +317,7 @@ def run_scipy(pair, repeats):
 
 def run_backward(pair, adjoint, forward_ms, repeats):
     height, width = pair["flow_r"].shape[:2]
-    config = WBAConfig(iterations=ITERATIONS, adjoint=adjoint)
+    config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=ITERATIONS), adjoint=ADJOINTS[adjoint])
     call = wba_call(config)
 
     def loss(flow_r, weight_r, T_init, flow_s, weight_s, K):

@@ -1,5 +1,7 @@
 """The confidence re-weighting (dtvsfm_jax.reweighting): pose loss, features, network, gradient through the WBA."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +15,7 @@ from dtvsfm_jax.reweighting.network import INITIAL_LOGIT
 from dtvsfm_jax.reweighting.pose_loss import SMOOTHING_DEG
 from dtvsfm_jax.reweighting.structured_outliers import moving_object_pairs
 from dtvsfm_jax.reweighting.training import make_batch, make_train_step
-from dtvsfm_jax.wba import WBAConfig
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig
 from solvers.lie import se3_exp, so3_exp
 
 
@@ -133,7 +135,8 @@ def trained_step():
         params = model.init(jax.random.key(0), batch.features_r[:1])
         params = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), params)
         optimizer = optax.adam(1e-2)
-        step = make_train_step(model, optimizer, WBAConfig(iterations=30, mode="tolerance", adjoint="implicit"))
+        config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=30, mode="tolerance"))
+        step = make_train_step(model, optimizer, config)
         opt_state = optimizer.init(params)
         new_params, _, loss0, grads = step(params, opt_state, batch)
         flat = jnp.concatenate([g.ravel() for g in jax.tree_util.tree_leaves(grads)])

@@ -1,5 +1,6 @@
 """The two-view weighted bundle adjustment: accuracy, structure, gradients, robustness."""
 
+import dataclasses
 import functools
 import subprocess
 import sys
@@ -10,8 +11,9 @@ import numpy as np
 import optimistix as optx
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
-from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from solvers import GlobalParams, ProblemData, Status, Variables, damp, gauss_newton_system, newton_step
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
+from solvers import (GlobalParams, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
+                     newton_step)
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_exp, se3_inverse, so3_log
 
@@ -65,8 +67,9 @@ def direction_error(T, T_true):
 
 
 SMALL = dict(height=12, width=16)
-CONVERGE = WBAConfig(iterations=40, mode="tolerance", rtol=0.0)
-UNROLLED = WBAConfig(iterations=20, damping="gauss_newton", adjoint="unrolled")
+CONVERGE = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=40, mode="tolerance", rtol=0.0))
+UNROLLED = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=20, adaptive_damping=False),
+                     adjoint=Unrolled())
 
 
 def test_noise_free_recovery(x64):
@@ -182,7 +185,7 @@ def test_gradients_match_finite_differences_and_each_other(x64):
 
 def test_vmap_equals_loop(x64):
     scenes = [scene(**SMALL, noise=0.2, seed=seed) for seed in range(3)]
-    config = WBAConfig(iterations=6)
+    config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=6))
     batch = {k: jnp.stack([sc[k] for sc in scenes]) for k in scenes[0]}
     batched = jax.jit(jax.vmap(lambda T0, fr, fs, wr, ws, K: solve_wba_dense(T0, fr, fs, wr, ws, K, K, config=config)))(
         batch["T_init"], batch["flow_r"], batch["flow_s"], batch["weight_r"], batch["weight_s"], batch["K"])
@@ -192,7 +195,7 @@ def test_vmap_equals_loop(x64):
             np.testing.assert_allclose(a[i], b, rtol=1e-9, atol=1e-12)
 
 
-DEFAULT = WBAConfig(iterations=10)
+DEFAULT = WBAConfig()
 
 
 def finite(result):

@@ -7,9 +7,9 @@ For pair ``b`` of a batch, with network parameters ``theta``::
     L(theta) = mean_b pose_loss(T_b, T*_b)                          (:mod:`.pose_loss`)
 
 The WBA is :func:`dtvsfm_jax.wba.solve_wba_dense`; ``dL/dtheta`` flows through its
-adjoint (``WBAConfig.adjoint``: "implicit", the implicit function theorem at the
-solution, or "unrolled", backpropagation through every iteration) into the weights and
-from there into the network. The features ``F`` are fixed inputs (no gradient).
+adjoint (``WBAConfig.adjoint``: :class:`solvers.Implicit`, the implicit function theorem
+at the solution, or :class:`solvers.Unrolled`, backpropagation through every iteration)
+into the weights and from there into the network. The features ``F`` are fixed inputs (no gradient).
 """
 
 from __future__ import annotations

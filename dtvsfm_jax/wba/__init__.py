@@ -4,10 +4,10 @@
   problem on :mod:`solvers` and :func:`solve_wba` / :func:`solve_wba_dense`;
 * :mod:`.closed_form`: the same Gauss-Newton blocks in closed form, structure of arrays
   (the fast path; the tests compare it with the autodiff reference);
-* :mod:`.config`: :class:`WBAConfig`.
+* :mod:`.config`: :class:`WBAConfig` and the WBA's solver settings :data:`WBA_SOLVER`.
 """
 
 from dtvsfm_jax.wba.bundle_adjustment import WBAResult, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from dtvsfm_jax.wba.config import WBAConfig
+from dtvsfm_jax.wba.config import WBA_SOLVER, WBAConfig
 
-__all__ = ["WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]
+__all__ = ["WBA_SOLVER", "WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]

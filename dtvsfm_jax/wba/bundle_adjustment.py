@@ -61,7 +61,7 @@ class WBAResult(NamedTuple):
     """Solution of :func:`solve_wba` (a pytree; batched under vmap).
 
     ``T`` (4, 4) with ``|t| = 1`` and depths in the same unit; ``cost`` and
-    ``cost_history`` (iterations + 1,) of the objective in the solver's scale;
+    ``cost_history`` (solver.max_iterations + 1,) of the objective in the solver's scale;
     ``status`` an ``int32`` :class:`solvers.Status` code; ``parallax_ok`` False where the translation
     (hence depth and its scale) is not observable.
     """
@@ -237,7 +237,7 @@ def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weigh
 
     The dtype is that of ``T_init`` (float32 by default; float64 supported). jit-able,
     vmap-able, differentiable with respect to targets, weights and ``T_init`` (the
-    latter only with ``adjoint="unrolled"``; the implicit adjoint gives it zero).
+    latter only with ``adjoint=Unrolled()``; the implicit adjoint gives it zero).
     """
     dtype = _float_dtype(T_init)
     columns = lambda pixels, targets: tuple(jnp.asarray(a, dtype) for a in  # noqa: E731
@@ -260,7 +260,7 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     data = ProblemData(sites=(sites_r[0], sites_s[0]), weights=(sites_r[1], sites_s[1]),
                        shared=((K_r, K_s), (K_s, K_r)), prior=gauge_strength(sites_r[1], sites_s[1], K_r, K_s, config))
     x0 = Variables(GlobalParams(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
-    solution = solve(wba_problem(config), x0, data, config.solver(), config.differentiation())
+    solution = solve(wba_problem(config), x0, data, config.solver, config.adjoint)
     no_data = solution.status == Status.NO_DATA
     x = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), x0, solution.x)
     T, (depth_r, depth_s) = _with_unit_translation(x.globals.pose, x.locals)
