@@ -131,7 +131,7 @@ def test_pipeline_options_reach_the_config():
     assert config.ransac_backend == "opencv" and config.mask == PipelineConfig().mask
     config = config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-polish-iterations", "7",
                                                  "--wba-iterations", "3", "--gamma", "0.2"]))
-    assert config.ransac == dataclasses.replace(JAX_RANSAC, pose_iterations=7)
+    assert config.ransac == dataclasses.replace(JAX_RANSAC, polish_iterations=7)
     assert (config.wba.solver.max_iterations, config.mask.gamma) == (3, 0.2)
     with pytest.raises(InputError, match="--ransac-method applies to the opencv RANSAC backend"):
         config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-method", "usac_magsac"]))

@@ -54,7 +54,7 @@ PIPELINE_OPTIONS = (
                    "depth of the outputs: the bundle adjustment's or the depth network's", DEPTH_SOURCES),
     PipelineOption("--ransac-method", {"opencv": "ransac.estimator.method"},
                    "estimator of the opencv RANSAC backend; poselib needs the optional package", ESTIMATOR_METHODS),
-    PipelineOption("--ransac-polish-iterations", {"opencv": "ransac.polish_iterations", "jax": "ransac.pose_iterations"},
+    PipelineOption("--ransac-polish-iterations", {"opencv": "ransac.polish_iterations", "jax": "ransac.polish_iterations"},
                    "Levenberg-Marquardt iterations polishing the RANSAC pose on the MSAC cost; 0 keeps the "
                    "estimator's pose, as in the paper"),
     PipelineOption("--gamma", "mask.gamma", "confidence threshold"),

@@ -80,7 +80,7 @@ class HostRansacConfig:
 #: estimator's own default of 4096 is for the 50%-outlier scenes of
 #: ``benchmarks/ransac_compare.py``, confident flow has far fewer) and the 30-iteration
 #: polish of the host backend's default.
-JAX_RANSAC = RansacConfig(num_hypotheses=1024, pose_iterations=30)
+JAX_RANSAC = RansacConfig(num_hypotheses=1024, polish_iterations=30)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,7 @@ Algorithm (the geometry is in :mod:`dtvsfm_jax.pose.essential`):
    Refining several hypotheses matters for the 8-point solver: a noisy all-inlier
    minimal set often explains only part of the inliers until it is refined.
 4. **Pose.** The four ``(R, t)`` of ``E`` and the cheirality test on the inliers (the
-   candidate with the most points in front of both cameras), then ``pose_iterations``
+   candidate with the most points in front of both cameras), then ``polish_iterations``
    Levenberg-Marquardt steps on the Sampson error over ``(R, t)`` with ``||t|| = 1``
    (:mod:`dtvsfm_jax.pose.polish`); the final inliers are those of the
    refined pose.
@@ -64,6 +64,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.essential import (
     essential_from_pose,
     in_front_of_both,
@@ -96,7 +97,7 @@ class RansacConfig:
 
     ``num_hypotheses`` (8-point minimal sets), ``num_plane_hypotheses``
     (plane-and-parallax hypotheses), ``refinement_iterations`` (8-point reweighting steps
-    per refined hypothesis), ``num_refined_hypotheses``, ``pose_iterations``
+    per refined hypothesis), ``num_refined_hypotheses``, ``polish_iterations``
     (Levenberg-Marquardt steps on the final pose), ``min_points`` and
     ``hypotheses_per_batch`` are static
     (they fix shapes and loop lengths);
@@ -110,16 +111,28 @@ class RansacConfig:
     confidence: float = 0.99
     refinement_iterations: int = 4
     num_refined_hypotheses: int = 16
-    pose_iterations: int = 10
+    polish_iterations: int = 10
     min_points: int = MINIMAL_SET_SIZE
     hypotheses_per_batch: int = 256
     num_plane_hypotheses: int = 0
+
+    def __post_init__(self):
+        # Only the static fields are checked: the array leaves may be tracers when a
+        # transformation rebuilds the config from its leaves.
+        counts = {"num_hypotheses": (self.num_hypotheses, 1), "refinement_iterations": (self.refinement_iterations, 0),
+                  "num_refined_hypotheses": (self.num_refined_hypotheses, 1),
+                  "polish_iterations": (self.polish_iterations, 0), "min_points": (self.min_points, MINIMAL_SET_SIZE),
+                  "hypotheses_per_batch": (self.hypotheses_per_batch, 1),
+                  "num_plane_hypotheses": (self.num_plane_hypotheses, 0)}
+        for name, (value, least) in counts.items():
+            if value < least:
+                raise InputError(f"RansacConfig.{name} must be at least {least}, got {value}")
 
 
 jax.tree_util.register_dataclass(
     RansacConfig,
     data_fields=["threshold_px", "confidence"],
-    meta_fields=["num_hypotheses", "refinement_iterations", "num_refined_hypotheses", "pose_iterations",
+    meta_fields=["num_hypotheses", "refinement_iterations", "num_refined_hypotheses", "polish_iterations",
                  "min_points", "hypotheses_per_batch", "num_plane_hypotheses"],
 )
 
@@ -344,9 +357,9 @@ def _pose_by_cheirality(data: Correspondences, E):
 
 
 def _polish(data: Correspondences, R, t, config: RansacConfig) -> PolishedPose:
-    """Step 4, polish: ``pose_iterations`` Levenberg-Marquardt steps on the Sampson error over ``(R, t)``."""
+    """Step 4, polish: ``polish_iterations`` Levenberg-Marquardt steps on the Sampson error over ``(R, t)``."""
     return PolishedPose(*refine_pose_sampson(R, t, data.x_r, data.x_s, data.K_r, data.K_s, data.weights,
-                                             config.threshold_px, config.pose_iterations))
+                                             config.threshold_px, config.polish_iterations))
 
 
 def _achieved_confidence(num_inliers, num_valid, num_hypotheses: int, dtype):
