@@ -262,8 +262,9 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     x0 = Variables(GlobalParams(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
     solution = solve(wba_problem(config), x0, data, config.solver, config.adjoint)
     no_data = solution.status == Status.NO_DATA
-    x = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), x0, solution.x)
-    T, (depth_r, depth_s) = _with_unit_translation(x.globals.pose, x.locals)
+    T, depths = _with_unit_translation(solution.x.globals.pose, solution.x.locals)
+    # without data, the start itself (rescaling it again would move it by an ulp)
+    T, (depth_r, depth_s) = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), (T0, x0.locals), (T, depths))
     forward = Direction(T=jax.lax.stop_gradient(T), K_a=K_r, K_b=K_s, sites=sites_r[0], weights=sites_r[1],
                         depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
