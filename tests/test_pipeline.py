@@ -1,6 +1,8 @@
 """The two-view pipeline's stages, one by one, and composed (dtvsfm_jax.pipeline)."""
 
 import importlib.util
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -286,3 +288,13 @@ def test_replace_fields_rebuilds_every_level_and_checks_it():
         replace_fields(PipelineConfig(), {"mask.gamma": -1.0})
     with pytest.raises(InputError, match="no field 'colour'"):
         replace_fields(PipelineConfig(), {"mask.colour": 1})
+
+
+def test_the_configuration_imports_neither_opencv_nor_a_flow_backend():
+    """Building a config probes nothing: no OpenCV, no flow backend, no network module is loaded."""
+    code = ("import sys\nfrom dtvsfm_jax.pipeline import PipelineConfig\nfrom dtvsfm_jax.pipeline.config import JAX_RANSAC\n"
+            "PipelineConfig(ransac=JAX_RANSAC)\n"
+            "print(sorted(m for m in ('cv2', 'poselib', 'dtvsfm_jax.flow.base', 'dtvsfm_jax.depth.network')"
+            " if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

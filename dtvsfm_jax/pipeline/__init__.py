@@ -9,10 +9,20 @@ from two depth starts and the refinement rounds), :mod:`.refinement` (induced-fl
 re-weighting), :mod:`.refinement_depth` (the rounds' depth), :mod:`.result` (the result,
 built in one place), :mod:`.two_view` (the composition), :mod:`.batched` (many pairs on
 many devices), :mod:`.config` (the configuration).
+
+Importing the package, or its configuration, loads neither OpenCV nor a flow backend nor
+a network: :class:`TwoViewSfM`, which imports every stage, is loaded on first use.
 """
+
+import importlib
 
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.result import TwoViewResult
-from dtvsfm_jax.pipeline.two_view import TwoViewSfM
 
 __all__ = ["PipelineConfig", "TwoViewResult", "TwoViewSfM"]
+
+
+def __getattr__(name: str):
+    if name == "TwoViewSfM":
+        return importlib.import_module("dtvsfm_jax.pipeline.two_view").TwoViewSfM
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
