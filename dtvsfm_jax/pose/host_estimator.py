@@ -44,39 +44,12 @@ import cv2
 import numpy as np
 
 from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.pose.estimator_config import MINIMAL_POINTS, OPENCV_METHOD_NAMES, EssentialEstimatorConfig
 from dtvsfm_jax.validation import check_intrinsics
 
-#: OpenCV robust estimators by name.
-OPENCV_METHODS = {
-    "ransac": cv2.RANSAC,
-    "lmeds": cv2.LMEDS,
-    "usac_default": cv2.USAC_DEFAULT,
-    "usac_accurate": cv2.USAC_ACCURATE,
-    "usac_fast": cv2.USAC_FAST,
-    "usac_magsac": cv2.USAC_MAGSAC,
-    "usac_prosac": cv2.USAC_PROSAC,
-    "usac_parallel": cv2.USAC_PARALLEL,
-}
-
-#: Fewest correspondences of any essential-matrix solver (the 5-point algorithm).
-MINIMAL_POINTS = 5
-
-
-@dataclass(frozen=True)
-class EssentialEstimatorConfig:
-    """Configuration of :func:`estimate_relative_pose_opencv` (the paper's defaults).
-
-    ``method`` is a key of :data:`OPENCV_METHODS` or ``"poselib"``; ``fallback_method`` (an
-    OpenCV method) runs when ``method`` raises ``cv2.error`` or returns no ``E``, ``None``
-    disables the fallback. ``threshold_px`` is the Sampson / epipolar distance in pixels.
-    """
-
-    method: str = "ransac"
-    fallback_method: str | None = "usac_magsac"
-    threshold_px: float = 1.0
-    confidence: float = 0.99
-    max_iterations: int = 1000
-    min_points: int = MINIMAL_POINTS
+#: OpenCV's robust estimators by the configuration's names.
+OPENCV_METHODS = dict(zip(OPENCV_METHOD_NAMES, (cv2.RANSAC, cv2.LMEDS, cv2.USAC_DEFAULT, cv2.USAC_ACCURATE, cv2.USAC_FAST,
+                                                cv2.USAC_MAGSAC, cv2.USAC_PROSAC, cv2.USAC_PARALLEL)))
 
 
 @dataclass(frozen=True)
@@ -183,14 +156,8 @@ def estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, weights=None,
       config: :class:`EssentialEstimatorConfig`.
 
     Raises:
-      InputError: for arrays of the wrong shape, invalid intrinsics or an unknown method.
+      InputError: for arrays of the wrong shape, invalid intrinsics, or poselib asked for and not installed.
     """
-    if config.method not in OPENCV_METHODS and config.method != "poselib":
-        raise InputError(f"unknown essential-matrix method {config.method!r}; "
-                         f"choose from {sorted(OPENCV_METHODS) + ['poselib']}")
-    if config.fallback_method is not None and config.fallback_method not in OPENCV_METHODS:
-        raise InputError(f"unknown fallback method {config.fallback_method!r}; "
-                         f"choose from {sorted(OPENCV_METHODS)} or None")
     points_r, points_s, K_r, K_s, weights = _check_inputs(points_r, points_s, K_r, K_s, weights)
     num_points = points_r.shape[0]
     used = (np.isfinite(weights) & (weights > 0)
