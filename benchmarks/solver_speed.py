@@ -56,7 +56,7 @@ import scipy.sparse
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba_dense, wba_problem
-from solvers import GlobalParams, Implicit, Unrolled
+from solvers import Implicit, PoseAndExtras, Unrolled
 from solvers.compilation import compiler_options
 from solvers.lie import se3_exp, se3_inverse
 
@@ -148,7 +148,7 @@ def objective_pieces(pair, dtype):
 
     def residuals(y, args=None):
         xi, depth_r, depth_s = y
-        g = GlobalParams(se3_exp(xi) @ T0, jnp.zeros((0,), dtype))
+        g = PoseAndExtras(se3_exp(xi) @ T0, jnp.zeros((0,), dtype))
         out = []
         for fn, d, s, w in zip(problem.residual_fns, (depth_r, depth_s), sites, weights):
             r = jax.vmap(fn, in_axes=(None, 0, 0, None))(g, d, s, (K, K))

@@ -4,10 +4,13 @@ Imports only JAX; nothing from :mod:`dtvsfm_jax`. The public names are re-export
 (``__all__``); the submodules say how each piece works:
 
 * :mod:`solvers.structured_problem`: "few globals + one scalar local per site" objectives
-  (:class:`StructuredProblem`, :class:`ProblemData`, :class:`Variables`) and their
-  arrowhead linearisations by autodiff (Gauss-Newton and exact Hessian).
-* :mod:`solvers.global_params`: :class:`GlobalParams`, a pose on SE(3) plus extra globals,
-  with the left retraction.
+  (:class:`StructuredProblem`, :class:`ProblemData`, :class:`Variables`; site groups
+  without locals too) and their arrowhead linearisations by autodiff (Gauss-Newton and
+  exact Hessian).
+* :mod:`solvers.manifold`: :class:`Manifold`, what the solver asks of the globals (the
+  tangent dimension and a retraction).
+* :mod:`solvers.pose_and_extras`: :class:`PoseAndExtras`, a pose on SE(3) plus extra
+  Euclidean globals, with the left retraction.
 * :mod:`solvers.arrowhead`: :class:`ArrowheadSystem`, its damping and Schur reduction
   (the pieces a problem's closed-form fast path reuses).
 * :mod:`solvers.levenberg_marquardt`: :class:`LevenbergMarquardt`, the iteration (fixed or
@@ -25,9 +28,10 @@ and a ``jit`` that applies them).
 from solvers.adjoints import AbstractAdjoint, Implicit, Unrolled
 from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
                                solve_arrowhead, solve_reduced)
-from solvers.global_params import GlobalParams, num_global, retract_globals
 from solvers.least_squares import solve
 from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, Solution
+from solvers.manifold import Manifold
+from solvers.pose_and_extras import PoseAndExtras
 from solvers.status import Status
 from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system, gauss_newton_system,
                                         tangent_cost, tangent_gradient)
@@ -35,10 +39,11 @@ from solvers.structured_problem import (ProblemData, StructuredProblem, Variable
 __all__ = [
     "AbstractAdjoint",
     "ArrowheadSystem",
-    "GlobalParams",
     "Implicit",
     "LMState",
     "LevenbergMarquardt",
+    "Manifold",
+    "PoseAndExtras",
     "ProblemData",
     "Solution",
     "Status",
@@ -52,8 +57,6 @@ __all__ = [
     "global_damping",
     "local_floor",
     "newton_step",
-    "num_global",
-    "retract_globals",
     "solve",
     "solve_arrowhead",
     "solve_reduced",

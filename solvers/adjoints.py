@@ -12,8 +12,8 @@ dispatches to it. The two adjoints:
   level passes the previous derivative through unchanged, so for "unrolled at
   convergence" use Gauss-Newton steps (``adaptive_damping=False``).
 * :class:`Implicit`: the implicit function theorem at the returned solution ``x*``. With
-  ``F(x, theta) = grad_x f(x (+) 0; theta)`` (tangent coordinates, so the pose is handled
-  on SE(3)) and ``F(x*, theta) = 0``, a perturbation ``x* (+) eps(theta)`` satisfies
+  ``F(x, theta) = grad_x f(x (+) 0; theta)`` (tangent coordinates, so the globals stay on
+  their manifold) and ``F(x*, theta) = 0``, a perturbation ``x* (+) eps(theta)`` satisfies
   ``d eps / d theta = -H^{-1} dF/d theta`` with ``H = d^2 f / d eps^2`` at ``x*``. (The
   second-order difference between ``(x (+) eps) (+) delta`` and ``x (+) (eps + delta)`` is
   multiplied by the gradient, which vanishes at ``x*``.) The vector-Jacobian product is
@@ -44,7 +44,6 @@ import jax
 import jax.numpy as jnp
 
 from solvers.arrowhead import damp, solve_arrowhead
-from solvers.global_params import num_global, retract_globals
 from solvers.levenberg_marquardt import LevenbergMarquardt, Solution
 from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system,
                                         gauss_newton_system, tangent_gradient)
@@ -101,9 +100,9 @@ def _implicit_fwd(problem: StructuredProblem, adjoint: Implicit, x_star: Variabl
 def _implicit_bwd(problem: StructuredProblem, adjoint: Implicit, residuals: tuple[Variables, ProblemData],
                   x_bar: Variables) -> tuple[Variables, ProblemData]:
     x_star, data = residuals
-    dtype = x_star.globals.pose.dtype
-    dp0 = jnp.zeros(num_global(x_star.globals), dtype)
-    _, pull_globals = jax.vjp(lambda dp: retract_globals(x_star.globals, dp), dp0)
+    dtype = x_star.dtype
+    dp0 = jnp.zeros(x_star.globals.tangent_dim, dtype)
+    _, pull_globals = jax.vjp(x_star.globals.retract, dp0)
     (eps_bar_p,) = pull_globals(x_bar.globals)
     eps_bar_d = tuple(x_bar.locals)
     if adjoint.hessian == "exact":

@@ -4,7 +4,8 @@ The unknowns of a structured least-squares step are ``P`` global parameters ``dp
 scalar local parameter ``dd_i`` per residual site ``i``. Sites come in groups (for example
 the two directions of a two-view bundle adjustment), group ``g`` holding ``N_g`` sites;
 every per-site array is stored as a flat ``(N_g,)`` array ("structure of arrays") and the
-global-by-local block as ``(P, N_g)``, one contiguous row per global parameter.
+global-by-local block as ``(P, N_g)``, one contiguous row per global parameter. (Sites
+that observe only the globals add to ``H_pp`` and have no local block.)
 
 Because site ``i`` couples only to the globals and to its own local parameter, the
 (symmetric) Hessian is an arrowhead::
@@ -52,7 +53,8 @@ import jax.numpy as jnp
 class ArrowheadSystem(NamedTuple):
     """Blocks of the arrowhead Hessian and the gradient (see the module docstring).
 
-    ``H_pd``, ``H_dd`` and ``g_d`` are tuples with one entry per site group.
+    ``H_pd``, ``H_dd`` and ``g_d`` are tuples with one entry per site group with a local
+    parameter (empty where no group has one: then the system is ``H_pp dp = x_p``).
     """
 
     H_pp: jax.Array  # (P, P)
@@ -86,6 +88,8 @@ def damp_local(H_dd: jax.Array, damping: jax.Array, floor_d: jax.Array) -> jax.A
 def damp(system: ArrowheadSystem, damping: jax.Array) -> ArrowheadSystem:
     """The damped system ``(H_pp~, H_pd, H_dd~)`` of the module docstring (same gradient)."""
     H_pp = system.H_pp + jnp.diag(global_damping(jnp.diagonal(system.H_pp), damping))
+    if not system.H_dd:  # no group has a local parameter
+        return system._replace(H_pp=H_pp)
     floor_d = local_floor(jnp.max(jnp.stack([jnp.max(h, initial=0.0) for h in system.H_dd])))
     return system._replace(H_pp=H_pp, H_dd=tuple(damp_local(h, damping, floor_d) for h in system.H_dd))
 

@@ -96,7 +96,7 @@ class LevenbergMarquardt:
 
     def init(self, problem: StructuredProblem, x0: Variables, data: ProblemData) -> LMState:
         """The state at ``x0``; the status starts as NO_DATA / NONFINITE where nothing can be solved."""
-        dtype = x0.globals.pose.dtype
+        dtype = x0.dtype
         cost0 = problem.cost(x0, data)
         total_weight = sum(jnp.sum(w) for w in data.weights)
         initial_status = jnp.where(

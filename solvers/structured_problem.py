@@ -1,24 +1,30 @@
 """A structured least-squares problem: a few globals plus one scalar local per residual site.
 
-Objective (site groups ``g``, sites ``i`` of a group, weights ``w_i >= 0``)::
+Objective (site groups ``g`` with a local parameter, groups ``h`` without, sites ``i`` of
+a group, weights ``w_i >= 0``)::
 
-    f(x) = 1/2 sum_g sum_i w_i |r_g(G, d_i, s_i, c)|^2 + 1/2 |r_prior(G, c_prior)|^2
+    f(x) = 1/2 sum_g sum_i w_i |r_g(G, d_i, s_i, c_g)|^2 + 1/2 sum_h sum_i w_i |q_h(G, s_i, c_h)|^2
+           + 1/2 |r_prior(G, c_prior)|^2
 
-* ``G = GlobalParams(pose, extra)`` (:mod:`solvers.global_params`), tangent ``dp`` (P,).
-* ``d_i`` the scalar local parameter of site ``i`` (a depth), ``s_i`` the site's data (a
-  pytree of arrays whose leading axis runs over the group's sites), ``c`` data shared by
-  every site of the group (intrinsics, say). ``r_g`` returns an ``(m,)`` residual.
+* ``G`` the globals, a :class:`solvers.Manifold` (:class:`solvers.PoseAndExtras`, say),
+  tangent ``dp`` ``(P,)``.
+* ``d_i`` the scalar local parameter of site ``i`` of a group ``g`` (a depth), ``s_i`` the
+  site's data (a pytree of arrays whose leading axis runs over the group's sites), ``c``
+  data shared by every site of the group (intrinsics, say). ``r_g`` and ``q_h`` return an
+  ``(m,)`` residual.
+* The groups ``h`` observe the globals only (correspondences that constrain a pose, say):
+  they add to ``H_pp`` and ``g_p`` and have no local block.
 * ``r_prior`` (optional) depends on the globals only, so the Hessian stays an arrowhead
   (:mod:`solvers.arrowhead`); it is where a gauge is fixed.
 
 Variables ``x = Variables(G, d)`` are updated by the retraction ``x (+) (dp, dd) =
-(retract_globals(G, dp), max(d + dd, local_lower_bound))``.
+(G.retract(dp), max(d + dd, local_lower_bound))``.
 
 Linearisations (all in tangent coordinates at ``x``, ``F(dp, dd) = f(x (+) (dp, dd))``):
 
 * :func:`gauss_newton_system`: ``J`` by forward-mode autodiff of the residuals;
-  ``H_pp = sum w J_p^T J_p + J_prior^T J_prior``, ``H_pd[:, i] = w_i J_p^T J_d``,
-  ``H_dd[i] = w_i J_d^T J_d``, ``g = sum w J^T r``.
+  ``H_pp = sum w J_p^T J_p + J_prior^T J_prior`` (over every group),
+  ``H_pd[:, i] = w_i J_p^T J_d``, ``H_dd[i] = w_i J_d^T J_d``, ``g = sum w J^T r``.
 * :func:`exact_system`: the exact Hessian of ``F`` at 0, including the second-order terms
   ``sum w r . d^2 r``. Each site still couples only the globals and its own local, so it
   is an arrowhead too. At a minimum with nonzero residuals only this one gives exact
@@ -39,21 +45,27 @@ import jax
 import jax.numpy as jnp
 
 from solvers.arrowhead import ArrowheadSystem, newton_step
-from solvers.global_params import GlobalParams, num_global, retract_globals
+from solvers.manifold import Manifold
 
 
 class Variables(NamedTuple):
-    """The unknowns: ``globals`` (:class:`GlobalParams`), ``locals`` (tuple of ``(N_g,)``)."""
+    """The unknowns: ``globals`` (a :class:`Manifold`), ``locals`` (one ``(N_g,)`` per group with locals)."""
 
-    globals: GlobalParams
+    globals: Manifold
     locals: tuple[jax.Array, ...]
+
+    @property
+    def dtype(self) -> jnp.dtype:
+        """The working dtype, that of the globals."""
+        return jnp.result_type(*jax.tree_util.tree_leaves(self.globals))
 
 
 class ProblemData(NamedTuple):
     """Everything the objective depends on besides the variables (all float arrays).
 
-    ``sites``, ``weights`` and ``shared`` are tuples with one entry per site group;
-    ``prior`` is passed to ``prior_fn``.
+    ``sites``, ``weights`` and ``shared`` are tuples with one entry per site group: those
+    of :attr:`StructuredProblem.residual_fns` first, then those of
+    :attr:`StructuredProblem.global_residual_fns`; ``prior`` is passed to ``prior_fn``.
     """
 
     sites: tuple[Any, ...]  # per group: a pytree of arrays with leading axis N_g
@@ -69,8 +81,10 @@ class StructuredProblem:
     The solver asks a problem for :meth:`retract`, :meth:`cost` and :meth:`damped_step`.
 
     Attributes:
-      residual_fns: one ``r(globals, local, site_data, shared) -> (m,)`` per site group,
-        written for one site (they are vmapped).
+      residual_fns: one ``r(globals, local, site_data, shared) -> (m,)`` per site group
+        with a local parameter, written for one site (they are vmapped).
+      global_residual_fns: one ``q(globals, site_data, shared) -> (m,)`` per site group
+        without a local parameter, written for one site.
       prior_fn: optional ``r_prior(globals, prior_data) -> (q,)``.
       local_lower_bound: lower clamp applied to the locals after each update (a minimum
         depth), or None.
@@ -84,6 +98,7 @@ class StructuredProblem:
     """
 
     residual_fns: tuple[Callable, ...]
+    global_residual_fns: tuple[Callable, ...] = ()
     prior_fn: Callable | None = None
     local_lower_bound: float | None = None
     linearize_fn: Callable | None = None
@@ -95,7 +110,7 @@ class StructuredProblem:
         locals_ = tuple(d + delta for d, delta in zip(x.locals, dd))
         if self.local_lower_bound is not None:
             locals_ = tuple(jnp.maximum(d, jnp.asarray(self.local_lower_bound, d.dtype)) for d in locals_)
-        return Variables(retract_globals(x.globals, dp), locals_)
+        return Variables(x.globals.retract(dp), locals_)
 
     def cost(self, x: Variables, data: ProblemData) -> jax.Array:
         """``f(x)`` (a scalar), by ``cost_fn`` where the problem supplies one."""
@@ -112,17 +127,39 @@ class StructuredProblem:
         return newton_step(system, damping)
 
 
-def _group_residuals(fn: Callable, globals_: GlobalParams, locals_: jax.Array, sites, shared) -> jax.Array:
-    """The residuals ``(N_g, m)`` of one group, ``fn`` vmapped over its sites."""
+def _local_groups(problem: StructuredProblem, x: Variables, data: ProblemData):
+    """``(r_g, d, sites, weights, shared)`` of every group with a local parameter."""
+    return zip(problem.residual_fns, x.locals, data.sites, data.weights, data.shared)
+
+
+def _global_groups(problem: StructuredProblem, data: ProblemData):
+    """``(q_h, sites, weights, shared)`` of every group without a local parameter."""
+    n = len(problem.residual_fns)
+    return zip(problem.global_residual_fns, data.sites[n:], data.weights[n:], data.shared[n:])
+
+
+def _group_residuals(fn: Callable, globals_: Manifold, locals_: jax.Array, sites, shared) -> jax.Array:
+    """The residuals ``(N_g, m)`` of a group with locals, ``fn`` vmapped over its sites."""
     return jax.vmap(fn, in_axes=(None, 0, 0, None))(globals_, locals_, sites, shared)
+
+
+def _global_group_residuals(fn: Callable, globals_: Manifold, sites, shared) -> jax.Array:
+    """The residuals ``(N_h, m)`` of a group without locals, ``fn`` vmapped over its sites."""
+    return jax.vmap(fn, in_axes=(None, 0, None))(globals_, sites, shared)
+
+
+def _group_cost(w: jax.Array, r: jax.Array) -> jax.Array:
+    """``1/2 sum_i w_i |r_i|^2`` for ``w`` ``(N,)``, ``r`` ``(N, m)``."""
+    return 0.5 * jnp.sum(w * jnp.sum(r * r, axis=-1))
 
 
 def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData) -> jax.Array:
     """``f(x)`` from the residual functions."""
-    total = jnp.zeros((), x.globals.pose.dtype)
-    for fn, d, s, w, c in zip(problem.residual_fns, x.locals, data.sites, data.weights, data.shared):
-        r = _group_residuals(fn, x.globals, d, s, c)
-        total = total + 0.5 * jnp.sum(w * jnp.sum(r * r, axis=-1))
+    total = jnp.zeros((), x.dtype)
+    for fn, d, s, w, c in _local_groups(problem, x, data):
+        total = total + _group_cost(w, _group_residuals(fn, x.globals, d, s, c))
+    for fn, s, w, c in _global_groups(problem, data):
+        total = total + _group_cost(w, _global_group_residuals(fn, x.globals, s, c))
     if problem.prior_fn is not None:
         r = problem.prior_fn(x.globals, data.prior)
         total = total + 0.5 * jnp.sum(r * r)
@@ -131,18 +168,25 @@ def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData)
 
 def tangent_cost(problem: StructuredProblem, x: Variables, data: ProblemData, dp: jax.Array,
                  dd: tuple[jax.Array, ...]) -> jax.Array:
-    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart); ``dp`` ``(P,)``, ``dd`` ``(N_g,)``."""
-    moved = Variables(retract_globals(x.globals, dp), tuple(d + delta for d, delta in zip(x.locals, dd)))
+    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart).
+
+    ``dp`` ``(P,)``, ``dd`` a tuple of ``(N_g,)``.
+    """
+    moved = Variables(x.globals.retract(dp), tuple(d + delta for d, delta in zip(x.locals, dd)))
     return _reference_cost(problem, moved, data)
 
 
 def tangent_gradient(problem: StructuredProblem, x: Variables,
                      data: ProblemData) -> tuple[jax.Array, tuple[jax.Array, ...]]:
     """``(g_p (P,), g_d tuple of (N_g,)) = grad F(0, 0)``: the Riemannian gradient of ``f`` at ``x``."""
-    dtype = x.globals.pose.dtype
-    dp0 = jnp.zeros(num_global(x.globals), dtype)
+    dp0 = jnp.zeros(x.globals.tangent_dim, x.dtype)
     dd0 = tuple(jnp.zeros_like(d) for d in x.locals)
     return jax.grad(lambda dp, dd: tangent_cost(problem, x, data, dp, dd), argnums=(0, 1))(dp0, dd0)
+
+
+def _global_blocks(w: jax.Array, J_p: jax.Array, r: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(sum w J_p^T J_p (P, P), sum w J_p^T r (P,))`` for ``J_p`` ``(N, m, P)``, ``r`` ``(N, m)``."""
+    return jnp.einsum("n,nmp,nmq->pq", w, J_p, J_p), jnp.einsum("n,nmp,nm->p", w, J_p, r)
 
 
 def gauss_newton_system(problem: StructuredProblem, x: Variables,
@@ -150,29 +194,38 @@ def gauss_newton_system(problem: StructuredProblem, x: Variables,
     """The Gauss-Newton arrowhead system at ``x`` and ``f(x)``, by autodiff (reference)."""
     if problem.linearize_fn is not None:
         return problem.linearize_fn(x, data)
-    dtype = x.globals.pose.dtype
-    P = num_global(x.globals)
+    dtype = x.dtype
+    P = x.globals.tangent_dim
     dp0 = jnp.zeros(P, dtype)
     H_pp = jnp.zeros((P, P), dtype)
     g_p = jnp.zeros(P, dtype)
     total = jnp.zeros((), dtype)
     H_pd, H_dd, g_d = [], [], []
-    for fn, d, s, w, c in zip(problem.residual_fns, x.locals, data.sites, data.weights, data.shared):
+    for fn, d, s, w, c in _local_groups(problem, x, data):
 
         def residuals(dp, locals_, fn=fn, s=s, c=c):
-            return _group_residuals(fn, retract_globals(x.globals, dp), locals_, s, c)
+            return _group_residuals(fn, x.globals.retract(dp), locals_, s, c)
 
         r = residuals(dp0, d)  # (N, m)
         J_p = jax.jacfwd(residuals)(dp0, d)  # (N, m, P)
         _, J_d = jax.jvp(lambda locals_: residuals(dp0, locals_), (d,), (jnp.ones_like(d),))  # (N, m)
-        H_pp = H_pp + jnp.einsum("n,nmp,nmq->pq", w, J_p, J_p)
-        g_p = g_p + jnp.einsum("n,nmp,nm->p", w, J_p, r)
+        H, g = _global_blocks(w, J_p, r)
+        H_pp, g_p = H_pp + H, g_p + g
         H_pd.append(jnp.einsum("n,nmp,nm->pn", w, J_p, J_d))
         H_dd.append(w * jnp.sum(J_d * J_d, axis=-1))
         g_d.append(w * jnp.sum(J_d * r, axis=-1))
-        total = total + 0.5 * jnp.sum(w * jnp.sum(r * r, axis=-1))
+        total = total + _group_cost(w, r)
+    for fn, s, w, c in _global_groups(problem, data):
+
+        def residuals(dp, fn=fn, s=s, c=c):
+            return _global_group_residuals(fn, x.globals.retract(dp), s, c)
+
+        r = residuals(dp0)  # (N, m)
+        H, g = _global_blocks(w, jax.jacfwd(residuals)(dp0), r)
+        H_pp, g_p = H_pp + H, g_p + g
+        total = total + _group_cost(w, r)
     if problem.prior_fn is not None:
-        prior = lambda dp: problem.prior_fn(retract_globals(x.globals, dp), data.prior)  # noqa: E731
+        prior = lambda dp: problem.prior_fn(x.globals.retract(dp), data.prior)  # noqa: E731
         r = prior(dp0)
         J = jax.jacfwd(prior)(dp0)
         H_pp = H_pp + J.T @ J
@@ -188,8 +241,7 @@ def exact_system(problem: StructuredProblem, x: Variables, data: ProblemData) ->
     the gradient) and ``H_dd[i] = d^2 F / d dd_i^2`` is the directional derivative of
     ``grad_dd F`` along all-ones (the off-diagonal local-local entries are zero).
     """
-    dtype = x.globals.pose.dtype
-    dp0 = jnp.zeros(num_global(x.globals), dtype)
+    dp0 = jnp.zeros(x.globals.tangent_dim, x.dtype)
     dd0 = tuple(jnp.zeros_like(d) for d in x.locals)
     F = lambda dp, dd: tangent_cost(problem, x, data, dp, dd)  # noqa: E731
     grad_p = jax.grad(F, argnums=0)

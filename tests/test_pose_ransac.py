@@ -1,6 +1,8 @@
 """Tests of the JAX essential-matrix RANSAC and its geometry (pose.essential,
 pose.polish, pose.ransac)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,7 +20,10 @@ from dtvsfm_jax.pose.essential import (
 )
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac, sample_minimal_sets
-from dtvsfm_jax.pose.polish import polish_relative_pose, refine_pose_sampson, retract
+from dtvsfm_jax.pose.polish import (POLISH_PROBLEM, POLISH_SOLVER, RotationAndDirection, polish_relative_pose,
+                                    refine_pose_sampson)
+from manifold_checks import check_manifold
+from solvers import ProblemData, Variables, solve, tangent_gradient
 
 #: A budget that keeps the tests quick and still finds 50%-outlier models.
 CONFIG = RansacConfig(num_hypotheses=1024)
@@ -195,7 +200,7 @@ def test_decomposition_and_cheirality_pick_the_true_pose(x64):
 def test_pose_refinement_converges_from_a_perturbed_pose(x64):
     scene = make_correspondences(8, CorrespondenceSceneConfig(num_points=100, outlier_ratio=0.0, noise_px=0.0))
     R, t = jnp.asarray(scene.T_0to1[:3, :3]), jnp.asarray(scene.T_0to1[:3, 3])
-    R0, t0 = retract(R, t, jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
+    R0, t0 = RotationAndDirection(R, t).retract(jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
     x_r = normalise_pixels(jnp.asarray(scene.K_r), jnp.asarray(scene.points_r))
     x_s = normalise_pixels(jnp.asarray(scene.K_s), jnp.asarray(scene.points_s))
     K_r, K_s = jnp.asarray(scene.K_r), jnp.asarray(scene.K_s)
@@ -217,7 +222,7 @@ def test_host_polish_reaches_the_pose_through_padding_and_outliers():
     the padding must not pull the pose, and outliers beyond the threshold must not either."""
     scene = make_correspondences(5, CorrespondenceSceneConfig(num_points=300, outlier_ratio=0.2, noise_px=0.0))
     R, t = jnp.asarray(scene.T_0to1[:3, :3]), jnp.asarray(scene.T_0to1[:3, 3])
-    R0, t0 = retract(R, t, jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
+    R0, t0 = RotationAndDirection(R, t).retract(jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
     T0 = np.eye(4)
     T0[:3, :3], T0[:3, 3] = R0, t0
     unchanged, _ = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 0)
@@ -228,3 +233,70 @@ def test_host_polish_reaches_the_pose_through_padding_and_outliers():
     assert inliers.shape == (300,)
     np.testing.assert_array_equal(inliers[scene.is_inlier], True)
     assert inliers[~scene.is_inlier].mean() < 0.1
+
+
+def _polish_data(scene, threshold_px, dtype):
+    """The scene's correspondences as the polish's :class:`solvers.ProblemData` (unit weights)."""
+    K_r, K_s = jnp.asarray(scene.K_r, dtype), jnp.asarray(scene.K_s, dtype)
+    x_r = normalise_pixels(K_r, jnp.asarray(scene.points_r, dtype))
+    x_s = normalise_pixels(K_s, jnp.asarray(scene.points_s, dtype))
+    weights = jnp.ones(len(scene.points_r), dtype)
+    return ProblemData(sites=((x_r, x_s),), weights=(weights,), shared=((K_r, K_s, jnp.asarray(threshold_px, dtype)),))
+
+
+def _msac_cost(R, t, data):
+    (x_r, x_s), (weights,), ((K_r, K_s, threshold),) = data.sites[0], data.weights, data.shared
+    return float(jnp.sum(weights * jnp.minimum(sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s),
+                                               threshold**2)))
+
+
+@pytest.mark.parametrize("t", [None, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0)])
+def test_rotation_and_direction_is_a_manifold(x64, t):
+    """SO(3) x S^2 of the polish: the interface properties, with the polish's own residual
+    (unclipped: a threshold above every distance), also where ``t`` is axis-aligned or has
+    equal components (the tangent basis' axis choice ties)."""
+    scene = _pose(4)
+    R = jnp.asarray(scene.T_0to1[:3, :3])
+    t = jnp.asarray(scene.T_0to1[:3, 3] if t is None else np.asarray(t) / np.linalg.norm(t))
+    data = _polish_data(scene, 1e6, jnp.float64)
+    residual_fn = POLISH_PROBLEM.global_residual_fns[0]
+
+    def residual(pose):
+        return jax.vmap(residual_fn, in_axes=(None, 0, None))(pose, data.sites[0], data.shared[0])
+
+    def on_manifold(pose):
+        return jnp.concatenate([(pose.R.T @ pose.R - jnp.eye(3)).ravel(), (jnp.linalg.det(pose.R) - 1.0)[None],
+                                (pose.t @ pose.t - 1.0)[None]])
+
+    point = RotationAndDirection(R, t)
+    assert point.tangent_dim == 5
+    check_manifold(point, residual, on_manifold)
+
+
+def test_polish_never_raises_the_msac_cost_and_reaches_the_true_pose(x64):
+    """Noise 0.5 px, 20% outliers, a start 0.5 deg off: every iteration keeps or lowers the
+    MSAC cost, the result is a stationary point of the clipped least squares, costs no
+    more than the true pose, and is close to it."""
+    scene = make_correspondences(12, CorrespondenceSceneConfig(num_points=300, outlier_ratio=0.2, noise_px=0.5))
+    R, t = jnp.asarray(scene.T_0to1[:3, :3]), jnp.asarray(scene.T_0to1[:3, 3])
+    R0, t0 = RotationAndDirection(R, t).retract(jnp.asarray([0.02, -0.02, 0.004, -0.006, 0.004]))
+    data = _polish_data(scene, 1.0, jnp.float64)
+    (x_r, x_s), (weights,), ((K_r, K_s, _),) = data.sites[0], data.weights, data.shared
+    R1, t1, cost = jax.jit(refine_pose_sampson, static_argnames="iterations")(R0, t0, x_r, x_s, K_r, K_s, weights, 1.0,
+                                                                              iterations=30)
+    np.testing.assert_allclose(float(cost), _msac_cost(R1, t1, data), rtol=1e-12)
+    assert _msac_cost(R1, t1, data) <= _msac_cost(R, t, data) < 0.8 * _msac_cost(R0, t0, data)
+    T1 = np.eye(4)
+    T1[:3, :3], T1[:3, 3] = R1, t1
+    error = pose_error(T1, scene.T_0to1, sign_ambiguous=False)
+    assert float(error.rotation) < 0.05 and float(error.translation) < 0.3
+
+    solver = dataclasses.replace(POLISH_SOLVER, max_iterations=30)
+    solution = jax.jit(lambda x, d: solve(POLISH_PROBLEM, x, d, solver))(Variables(RotationAndDirection(R0, t0), ()),
+                                                                         data)
+    history = 2.0 * np.asarray(solution.cost_history)
+    assert np.all(np.diff(history) <= 0.0) and history[-1] < history[0]
+    np.testing.assert_allclose(history[-1], float(cost), rtol=1e-12)
+    g_p, _ = tangent_gradient(POLISH_PROBLEM, solution.x, data)
+    assert float(jnp.max(jnp.abs(g_p))) < 1e-6 * float(jnp.max(jnp.abs(tangent_gradient(
+        POLISH_PROBLEM, Variables(RotationAndDirection(R0, t0), ()), data)[0])))

@@ -96,6 +96,36 @@ def test_vmap_equals_loop(x64):
         assert int(batched.iterations[i]) == int(single.iterations)
 
 
+solve_problem = jax.jit(solve, static_argnums=(0, 3, 4))
+
+
+def globals_summary(x):
+    """A scalar of the solution touching the pose and the extra."""
+    weights = jnp.arange(1.0, 7.0, dtype=x.globals.pose.dtype)
+    return jnp.sum(weights * se3_log(x.globals.pose)) + 3.0 * x.globals.extra[0]
+
+
+def test_sites_without_locals_converge_and_differentiate(x64):
+    """Known points alone (no local block at all) and beside the depths: the solve reaches a
+    stationary point, and the implicit gradient matches central differences."""
+    _, x0, data = structured_toy.make(noise=0.5, known_points=30)
+    cases = ((structured_toy.PROBLEM_WITH_GLOBAL_SITES, x0, data),
+             (structured_toy.GLOBAL_ONLY, *structured_toy.globals_only(x0, data)))
+    for problem, start, problem_data in cases:
+        solution = solve_problem(problem, start, problem_data, TIGHT, Implicit())
+        assert int(solution.status) == Status.CONVERGED
+        g_p, g_d = tangent_gradient(problem, solution.x, problem_data)
+        scale = float(jnp.max(jnp.abs(tangent_gradient(problem, start, problem_data)[0])))
+        assert float(jnp.max(jnp.abs(g_p))) < 1e-9 * scale
+        assert all(float(jnp.max(jnp.abs(g))) < 1e-9 * scale for g in g_d)
+        # Gauss-Newton steps: the LM's cost-based acceptance stops within ~1e-9 of the minimum
+        # along weak directions, which is noise for central differences of step 1e-5
+        loss = lambda s: globals_summary(  # noqa: E731
+            solve_problem(problem, start, perturbed(problem_data, s), UNROLLED, Implicit()).x)
+        h = 1e-5
+        np.testing.assert_allclose(jax.grad(loss)(0.0), (loss(h) - loss(-h)) / (2 * h), rtol=1e-4)
+
+
 def test_float32_stays_float32():
     _, x0, data = structured_toy.make(dtype=jnp.float32)
     solution = run(x0, data, LevenbergMarquardt(max_iterations=5), Implicit())

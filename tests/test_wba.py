@@ -12,7 +12,7 @@ import optimistix as optx
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from solvers import (GlobalParams, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
+from solvers import (PoseAndExtras, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
                      newton_step)
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_exp, se3_inverse, so3_log
@@ -93,7 +93,7 @@ def linear_problem(s, T, depth_r, depth_s, jacobian):
     data = ProblemData(sites=(sites(s["flow_r"]), sites(s["flow_s"])),
                        weights=(s["weight_r"].ravel(), s["weight_s"].ravel()), shared=((s["K"], s["K"]),) * 2,
                        prior=jnp.asarray(30.0, s["K"].dtype))
-    x = Variables(GlobalParams(T, jnp.zeros((0,), T.dtype)), (depth_r.ravel(), depth_s.ravel()))
+    x = Variables(PoseAndExtras(T, jnp.zeros((0,), T.dtype)), (depth_r.ravel(), depth_s.ravel()))
     return wba_problem(WBAConfig(jacobian=jacobian)), x, data
 
 
@@ -135,7 +135,7 @@ def test_converged_solution_equals_optimistix(x64):
 
     def residuals(y, args):
         xi, depth_r, depth_s = y
-        g = GlobalParams(se3_exp(xi) @ T0, jnp.zeros((0,), T0.dtype))
+        g = PoseAndExtras(se3_exp(xi) @ T0, jnp.zeros((0,), T0.dtype))
         out = []
         for fn, d, site, w, c in zip(problem.residual_fns, (depth_r, depth_s), data.sites, data.weights,
                                      data.shared):

@@ -1,33 +1,42 @@
-"""Non-linear refinement of a relative pose on the Sampson error, in pure JAX.
+"""Polish of a relative pose on the MSAC cost of its correspondences, by the solvers' Levenberg-Marquardt.
 
 The last stage of the JAX essential-matrix RANSAC (:mod:`dtvsfm_jax.pose.ransac`): the
 linear 8-point estimate, even from all inliers, is not the minimiser of the geometric
-error once it is projected onto the essential manifold, so the pose is polished by
-Levenberg-Marquardt directly on the manifold of relative poses with unit translation.
-:func:`polish_relative_pose` applies the same polish to a host estimate (OpenCV's
-RANSAC keeps the best minimal-sample pose without any local optimisation).
+error once it is projected onto the essential manifold, so the pose is polished directly
+on the manifold of relative poses with unit translation. :func:`polish_relative_pose`
+applies the same polish to a host estimate (OpenCV's RANSAC keeps the best minimal-sample
+pose without any local optimisation).
 
-Parameters: ``R in SO(3)`` and ``t in S^2`` (``||t|| = 1``), five degrees of freedom.
-The tangent vector is ``delta = (v, w)``, translation part first as in :mod:`solvers.lie`:
-``v in R^2`` moves ``t`` in the plane orthogonal to it, ``w in R^3`` rotates ``R``,
+Parameters: :class:`RotationAndDirection`, ``R in SO(3)`` and ``t in S^2``
+(``||t|| = 1``), a :class:`solvers.Manifold` of five dimensions. The tangent vector is
+``delta = (v, w)``, translation part first as in :mod:`solvers.lie`: ``v in R^2`` moves
+``t`` in the plane orthogonal to it, ``w in R^3`` rotates ``R``::
 
     R <- exp(w) R,            t <- (t + B(t) v) / ||t + B(t) v||,
 
-with ``B(t)`` a 3x2 orthonormal basis of ``t``'s tangent plane. The residual of
-correspondence ``i`` is its signed Sampson distance in pixels,
-``r_i = sqrt(w_i) (x_s^T E x_r) / |grad_i|`` with ``E = [t]_x R`` and ``|grad_i|^2`` the
-pixel-gradient norm of :func:`dtvsfm_jax.pose.essential.sampson_terms`, so that
-``r_i^2`` is the squared Sampson distance of :func:`sampson_error_px`.
+with ``B(t)`` a 3x2 orthonormal basis of ``t``'s tangent plane (:func:`tangent_basis`).
 
-Each iteration takes the current inliers (Sampson distance below the threshold),
-linearises ``r`` at ``delta = 0`` by forward-mode autodiff (an ``(N, 5)`` Jacobian ``J``),
-solves ``(J^T J + lambda diag(J^T J)) delta = -J^T r`` and keeps the step only if it
-lowers the MSAC cost ``sum_i w_i min(d_i^2, tau^2)`` over all correspondences; ``lambda``
-falls by :data:`DAMPING_DECREASE` after an accepted step and rises by
-:data:`DAMPING_INCREASE` after a rejected one. The cost therefore never increases.
+Cost. Correspondence ``i`` has the signed Sampson distance in pixels
+``d_i = (x_s^T E x_r) / |grad_i|`` with ``E = [t]_x R`` and ``|grad_i|^2`` the
+pixel-gradient norm of :func:`dtvsfm_jax.pose.essential.sampson_terms` (``d_i^2`` is the
+squared Sampson distance of :func:`sampson_error_px`). The MSAC cost with threshold
+``tau`` is exactly twice a least-squares cost::
+
+    sum_i w_i min(d_i^2, tau^2) = 2 * 1/2 sum_i w_i r_i^2,      r_i = clip(d_i, -tau, tau).
+
+The clip has derivative 1 for the inliers (``|d_i| < tau``) and 0 beyond, so the
+Gauss-Newton linearisation of ``r`` involves only the current inliers, and the solver's
+rule of accepting a step only if the cost does not increase keeps the MSAC cost from
+ever rising. The correspondences are one site group without a local parameter
+(:attr:`solvers.StructuredProblem.global_residual_fns`); the cost is evaluated from the
+squared Sampson distance (``cost_fn``: the same number as ``1/2 sum w r^2``, computed as
+the MSAC cost elsewhere is). The settings are :data:`POLISH_SOLVER`'s.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,21 +44,22 @@ import numpy as np
 
 from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
+from solvers import LevenbergMarquardt, ProblemData, StructuredProblem, Unrolled, Variables, solve
 from solvers.lie import so3_exp
 
 #: Host correspondences are padded (with weight 0) to a multiple of this, so that
 #: :func:`polish_relative_pose` compiles once per size bucket, not once per count.
 POLISH_BUCKET = 1024
-#: Initial Levenberg-Marquardt damping (relative to the diagonal of ``J^T J``).
-INITIAL_DAMPING = 1e-3
-#: Factor applied to the damping after an accepted step.
-DAMPING_DECREASE = 0.1
-#: Factor applied to the damping after a rejected step.
-DAMPING_INCREASE = 10.0
+#: The polish's Levenberg-Marquardt: damping from ``1e-3`` (relative to the diagonal of
+#: ``J^T J``), x10 after a rejected step and x0.1 after an accepted one; no tolerance
+#: stops it before its iterations are spent, except a step that leaves the cost unchanged
+#: (``rtol = 0``). ``max_iterations`` is replaced by the caller's ``iterations``.
+POLISH_SOLVER = LevenbergMarquardt(initial_damping=1e-3, damping_increase=10.0, damping_decrease=0.1, rtol=0.0,
+                                   xtol=0.0)
 
 
-def tangent_basis(t: jnp.ndarray) -> jnp.ndarray:
-    """A ``(3, 2)`` orthonormal basis of the plane orthogonal to the unit vector ``t``.
+def tangent_basis(t: jax.Array) -> jax.Array:
+    """A ``(3, 2)`` orthonormal basis of the plane orthogonal to the unit vector ``t`` ``(3,)``.
 
     Built from the coordinate axis least aligned with ``t`` (never parallel to it).
     """
@@ -60,64 +70,77 @@ def tangent_basis(t: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([b_1, b_2], axis=-1)
 
 
-def retract(R: jnp.ndarray, t: jnp.ndarray, delta: jnp.ndarray):
-    """Apply the tangent vector ``delta = (v (2,), w (3,))`` to ``(R, t)``."""
-    t_new = t + tangent_basis(t) @ delta[:2]
-    return so3_exp(delta[2:]) @ R, t_new / jnp.linalg.norm(t_new)
+class RotationAndDirection(NamedTuple):
+    """A relative pose with unit translation, on SO(3) x S^2 (module docstring)."""
+
+    R: jax.Array  # (3, 3)
+    t: jax.Array  # (3,), ||t|| = 1
+
+    @property
+    def tangent_dim(self) -> int:
+        """Five: two for the direction, three for the rotation."""
+        return 5
+
+    def retract(self, delta: jax.Array) -> RotationAndDirection:
+        """Apply the tangent vector ``delta = (v (2,), w (3,))``."""
+        t = self.t + tangent_basis(self.t) @ delta[:2]
+        return RotationAndDirection(so3_exp(delta[2:]) @ self.R, t / jnp.linalg.norm(t))
+
+
+def _clipped_distance(pose: RotationAndDirection, site: tuple[jax.Array, jax.Array],
+                      shared: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
+    """``r = clip(d, -tau, tau)`` ``(1,)`` of one correspondence ``site = (x_r (3,), x_s (3,))``.
+
+    Where the pixel gradient vanishes (below the floor of :func:`sampson_error_px`) the
+    distance is ``tau`` (an outlier) unless the algebraic residual is 0 too.
+    """
+    x_r, x_s = site
+    K_r, K_s, threshold = shared
+    residual, gradient_sq = sampson_terms(essential_from_pose(pose.R, pose.t), x_r[None], x_s[None], K_r, K_s)
+    informative = gradient_sq > jnp.sqrt(jnp.finfo(gradient_sq.dtype).tiny)
+    distance = jnp.where(informative, residual / jnp.sqrt(jnp.where(informative, gradient_sq, 1.0)),
+                         jnp.sign(residual) * threshold)
+    return jnp.clip(distance, -threshold, threshold)
+
+
+def _half_msac_cost(x: Variables, data: ProblemData) -> jax.Array:
+    """``1/2 sum_i w_i min(d_i^2, tau^2)``, from the squared Sampson distance."""
+    (x_r, x_s), (weights,), ((K_r, K_s, threshold),) = data.sites[0], data.weights, data.shared
+    error_sq = sampson_error_px(essential_from_pose(x.globals.R, x.globals.t), x_r, x_s, K_r, K_s)
+    return 0.5 * jnp.sum(weights * jnp.minimum(error_sq, threshold**2))
+
+
+#: The polish as a structured problem: one group of correspondences, no local parameters.
+POLISH_PROBLEM = StructuredProblem(residual_fns=(), global_residual_fns=(_clipped_distance,),
+                                   cost_fn=_half_msac_cost)
 
 
 def refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterations: int):
-    """Levenberg-Marquardt on the Sampson error of the inliers; returns ``(R, t, cost)``.
+    """Levenberg-Marquardt on the MSAC cost of the Sampson distances; returns ``(R, t, cost)``.
 
     Args:
       R, t: initial rotation ``(3, 3)`` and unit translation ``(3,)``.
       x_r, x_s: ``(N, 3)`` normalised homogeneous coordinates.
       K_r, K_s: ``(3, 3)`` intrinsics (the residuals are in pixels).
-      weights: ``(N,)`` non-negative; zero ignores a correspondence.
+      weights: ``(N,)`` non-negative; zero (or not a number) ignores a correspondence.
       threshold_px: inlier threshold ``tau`` of the truncated (MSAC) cost.
-      iterations: static number of iterations.
+      iterations: static number of iterations (0 returns the start).
+
+    Returns:
+      ``R`` ``(3, 3)``, ``t`` ``(3,)`` and the MSAC cost ``sum_i w_i min(d_i^2, tau^2)``
+      at them, never above that of the start.
     """
     dtype = x_r.dtype
-    threshold_sq = jnp.asarray(threshold_px, dtype) ** 2
-    floor = jnp.sqrt(jnp.finfo(dtype).tiny)
-
-    def msac_cost(R, t):
-        error_sq = sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s)
-        cost = jnp.sum(jnp.where(weights > 0, weights * jnp.minimum(error_sq, threshold_sq), 0.0))
-        return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-
-    def step(_, state):
-        R, t, cost, damping = state
-        inliers = (weights > 0) & (sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s) < threshold_sq)
-        root_w = jnp.where(inliers, jnp.sqrt(jnp.where(inliers, weights, 1.0)), 0.0)
-
-        def residuals(delta):
-            R_d, t_d = retract(R, t, delta)
-            residual, gradient_sq = sampson_terms(essential_from_pose(R_d, t_d), x_r, x_s, K_r, K_s)
-            informative = gradient_sq > floor
-            return jnp.where(informative, root_w * residual / jnp.sqrt(jnp.where(informative, gradient_sq, 1.0)), 0.0)
-
-        zero = jnp.zeros((5,), dtype)
-        r = residuals(zero)
-        J = jax.jacfwd(residuals)(zero)
-        JtJ = J.T @ J
-        Jtr = J.T @ r
-        damped = JtJ + damping * jnp.diag(jnp.maximum(jnp.diag(JtJ), floor))
-        delta = -jnp.linalg.solve(damped, Jtr)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, zero)
-        R_new, t_new = retract(R, t, delta)
-        cost_new = msac_cost(R_new, t_new)
-        better = cost_new < cost
-        return (
-            jnp.where(better, R_new, R),
-            jnp.where(better, t_new, t),
-            jnp.where(better, cost_new, cost),
-            jnp.where(better, damping * DAMPING_DECREASE, damping * DAMPING_INCREASE),
-        )
-
-    state = (R, t, msac_cost(R, t), jnp.asarray(INITIAL_DAMPING, dtype))
-    R, t, cost, _ = jax.lax.fori_loop(0, iterations, step, state)
-    return R, t, cost
+    valid = weights > 0
+    ignored = lambda x: jnp.where(valid[:, None], x, 0.0)  # noqa: E731  (x = 0: no residual, finite)
+    data = ProblemData(sites=((ignored(x_r), ignored(x_s)),), weights=(jnp.where(valid, weights, 0.0),),
+                       shared=((K_r, K_s, jnp.asarray(threshold_px, dtype)),))
+    x0 = Variables(RotationAndDirection(R, t), ())
+    if iterations == 0:
+        return R, t, 2.0 * POLISH_PROBLEM.cost(x0, data)
+    solution = solve(POLISH_PROBLEM, x0, data, dataclasses.replace(POLISH_SOLVER, max_iterations=iterations),
+                     Unrolled())
+    return solution.x.globals.R, solution.x.globals.t, 2.0 * solution.cost
 
 
 _refine_jit = jax.jit(refine_pose_sampson, static_argnames="iterations")

@@ -52,7 +52,7 @@ from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_poin
 from dtvsfm_jax.wba.closed_form import (Direction, direction_blocks, direction_cost, direction_depth_step,
                                         direction_max_H_dd, direction_reduced, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
-from solvers import (ArrowheadSystem, GlobalParams, ProblemData, Status, StructuredProblem, Variables, global_damping,
+from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Variables, global_damping,
                      local_floor, solve, solve_reduced)
 from solvers.lie import se3_inverse
 
@@ -259,7 +259,7 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     T0, _ = _with_unit_translation(T_init, ())
     data = ProblemData(sites=(sites_r[0], sites_s[0]), weights=(sites_r[1], sites_s[1]),
                        shared=((K_r, K_s), (K_s, K_r)), prior=gauge_strength(sites_r[1], sites_s[1], K_r, K_s, config))
-    x0 = Variables(GlobalParams(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
+    x0 = Variables(PoseAndExtras(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
     solution = solve(wba_problem(config), x0, data, config.solver, config.adjoint)
     no_data = solution.status == Status.NO_DATA
     T, depths = _with_unit_translation(solution.x.globals.pose, solution.x.locals)
