@@ -88,11 +88,23 @@ def test_fallback_when_ransac_returns_no_matrix(scene, monkeypatch):
     _assert_recovers(result, scene)
 
 
-def test_zero_motion_trips_opencv_and_is_reported(scene):
-    """Identical points (no motion) make OpenCV 5's 5-point RANSAC raise in solvePoly; the
-    fallback runs, and the pose fails the cheirality test: a flagged failure, no exception."""
-    with pytest.raises(cv2.error):
-        cv2.findEssentialMat(scene.points_r, scene.points_r.copy(), scene.K_r, method=cv2.RANSAC, prob=0.99, threshold=1.0)
+def test_a_raising_estimator_falls_back_and_zero_motion_is_reported(scene, monkeypatch):
+    """OpenCV 5's 5-point RANSAC raises in solvePoly on some inputs (whether it does on a given
+    input varies between OpenCV releases and RNG states, so the raise is simulated here): the
+    fallback runs, and identical points (no motion) fail the cheirality test: a flagged
+    failure, no exception."""
+    find_essential = cv2.findEssentialMat
+
+    def raising_for_ransac(*args, method, **kwargs):
+        if method == cv2.RANSAC:
+            raise cv2.error("OpenCV(5.0.0) solvePoly: (-215:Assertion failed) in function 'solvePoly'")
+        return find_essential(*args, method=method, **kwargs)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", raising_for_ransac)
+    result = estimate_relative_pose_opencv(scene.points_r, scene.points_s, scene.K_r, scene.K_s)
+    assert result.success and result.fallback_used and result.method == "usac_magsac"
+    assert "solvePoly" in result.message
+    _assert_recovers(result, scene)
     result = estimate_relative_pose_opencv(scene.points_r, scene.points_r.copy(), scene.K_r, scene.K_s)
     assert result.fallback_used and result.method == "usac_magsac"
     assert not result.success and "cheirality" in result.message and "solvePoly" in result.message
