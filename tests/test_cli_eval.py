@@ -47,7 +47,7 @@ def test_eval_pairs_writes_the_issue_keys_and_prints_the_table(evaluated):
     assert set(summary) == {"auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20", "n_pairs", "n_failed",
                             "per_pair", "depth", "command", "config"}
     assert summary["n_pairs"] == 3 and summary["n_failed"] == 1
-    assert summary["config"]["refinement_iterations"] == 0 and summary["command"].startswith("dtvsfm")
+    assert summary["config"]["refinement"]["iterations"] == 0 and summary["command"].startswith("dtvsfm")
     assert [(p["name0"], p["name1"]) for p in summary["per_pair"]] == [(r.name0, r.name1) for r in evaluated["records"]]
     table = evaluated["stdout"]
     assert "AUC@5" in table and "mAP@20" in table and "1/3" in table and "L1-inv" in table
