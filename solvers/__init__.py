@@ -25,11 +25,11 @@ and :mod:`solvers.compilation` (XLA compiler options for programs containing the
 and a ``jit`` that applies them).
 """
 
-from solvers.adjoints import AbstractAdjoint, Implicit, Unrolled
+from solvers.adjoints import AbstractAdjoint, Hessian, Implicit, Unrolled
 from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
                                solve_arrowhead, solve_reduced)
 from solvers.least_squares import solve
-from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, Solution
+from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, LoopMode, Solution
 from solvers.manifold import Manifold
 from solvers.pose_and_extras import PoseAndExtras
 from solvers.status import Status
@@ -39,9 +39,11 @@ from solvers.structured_problem import (ProblemData, StructuredProblem, Variable
 __all__ = [
     "AbstractAdjoint",
     "ArrowheadSystem",
+    "Hessian",
     "Implicit",
     "LMState",
     "LevenbergMarquardt",
+    "LoopMode",
     "Manifold",
     "PoseAndExtras",
     "ProblemData",

@@ -25,9 +25,9 @@ dispatches to it. The two adjoints:
 
   ``theta`` is the problem data (site data, weights, shared and prior data); the initial
   point gets a zero gradient (a minimiser does not depend on where the search started).
-  It is exact only at a minimum: use ``mode="tolerance"`` or enough iterations. ``H`` is
-  the exact Hessian by default (``hessian="exact"``), which gives exact gradients also
-  when residuals do not vanish at the solution; ``hessian="gauss_newton"`` drops the
+  It is exact only at a minimum: use ``LoopMode.TOLERANCE`` or enough iterations. ``H`` is
+  the exact Hessian by default (``Hessian.EXACT``), which gives exact gradients also
+  when residuals do not vanish at the solution; ``Hessian.GAUSS_NEWTON`` drops the
   ``sum w r d^2 r`` terms and is exact only for zero-residual solutions. ``H`` must be
   non-singular: any gauge freedom of the objective has to be fixed by the prior
   (:mod:`solvers.structured_problem`); locals without data (zero weight) get the damping
@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import enum
 import functools
 
 import jax
@@ -68,15 +69,22 @@ class Unrolled(AbstractAdjoint):
         return solver.run(problem, x0, data, differentiable=True)
 
 
+class Hessian(str, enum.Enum):
+    """The Hessian of the implicit adjoint: exact, or Gauss-Newton (module docstring)."""
+
+    EXACT = "exact"
+    GAUSS_NEWTON = "gauss_newton"
+
+
 @dataclasses.dataclass(frozen=True)
 class Implicit(AbstractAdjoint):
-    """Implicit function theorem at the solution; ``hessian`` is "exact" or "gauss_newton"."""
+    """Implicit function theorem at the solution; ``hessian`` a :class:`Hessian`."""
 
-    hessian: str = "exact"
+    hessian: Hessian = Hessian.EXACT
 
     def __post_init__(self):
-        if self.hessian not in ("exact", "gauss_newton"):
-            raise ValueError(f"hessian must be 'exact' or 'gauss_newton', got {self.hessian!r}")
+        if not isinstance(self.hessian, Hessian):
+            raise TypeError(f"hessian must be a Hessian (EXACT or GAUSS_NEWTON), got {self.hessian!r}")
 
     def apply(self, solver: LevenbergMarquardt, problem: StructuredProblem, x0: Variables,
               data: ProblemData) -> Solution:
@@ -105,7 +113,7 @@ def _implicit_bwd(problem: StructuredProblem, adjoint: Implicit, residuals: tupl
     _, pull_globals = jax.vjp(x_star.globals.retract, dp0)
     (eps_bar_p,) = pull_globals(x_bar.globals)
     eps_bar_d = tuple(x_bar.locals)
-    if adjoint.hessian == "exact":
+    if adjoint.hessian is Hessian.EXACT:
         system = exact_system(problem, x_star, data)
     else:
         system, _ = gauss_newton_system(problem, x_star, data)

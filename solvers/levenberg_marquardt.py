@@ -17,16 +17,17 @@ for every site (``xtol = None``: the square root of the dtype's machine epsilon)
 
 The solver has optimistix's shape: an immutable :class:`LMState` pytree and the methods
 ``init`` / ``step`` / ``terminate`` / ``postprocess``; ``run`` drives them with
-``lax.scan`` for ``mode="fixed"`` (exactly ``max_iterations`` steps) or ``lax.while_loop``
-for ``mode="tolerance"`` (stop at convergence or after ``max_iterations``). Reverse-mode
+``lax.scan`` for ``LoopMode.FIXED`` (exactly ``max_iterations`` steps) or ``lax.while_loop``
+for ``LoopMode.TOLERANCE`` (stop at convergence or after ``max_iterations``). Reverse-mode
 differentiation through the loop (the unrolled adjoint) needs a scan, so for
-``mode="tolerance"`` with ``differentiable=True`` the loop is a scan of
+``LoopMode.TOLERANCE`` with ``differentiable=True`` the loop is a scan of
 ``max_iterations`` steps that freezes the state once converged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import NamedTuple
 
 import jax
@@ -62,13 +63,20 @@ def _select(pred, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(pred, u, v), a, b)
 
 
+class LoopMode(str, enum.Enum):
+    """How many iterations run: exactly ``max_iterations`` (``lax.scan``), or until converged."""
+
+    FIXED = "fixed"
+    TOLERANCE = "tolerance"
+
+
 @dataclasses.dataclass(frozen=True)
 class LevenbergMarquardt:
     """Solver settings (static).
 
     Attributes:
-      max_iterations: iterations of ``mode="fixed"``, upper bound of ``mode="tolerance"``.
-      mode: ``"fixed"`` (``lax.scan``) or ``"tolerance"`` (``lax.while_loop``).
+      max_iterations: iterations of ``LoopMode.FIXED``, upper bound of ``LoopMode.TOLERANCE``.
+      mode: :class:`LoopMode`, ``FIXED`` (``lax.scan``) or ``TOLERANCE`` (``lax.while_loop``).
       adaptive_damping: True for Levenberg-Marquardt, False for Gauss-Newton steps with the
         fixed damping ``initial_damping``.
       initial_damping, damping_increase, damping_decrease, min_damping, max_damping:
@@ -77,7 +85,7 @@ class LevenbergMarquardt:
     """
 
     max_iterations: int = 10
-    mode: str = "fixed"
+    mode: LoopMode = LoopMode.FIXED
     adaptive_damping: bool = True
     initial_damping: float = 1e-4
     damping_increase: float = 10.0
@@ -89,8 +97,8 @@ class LevenbergMarquardt:
     xtol: float | None = None
 
     def __post_init__(self):
-        if self.mode not in ("fixed", "tolerance"):
-            raise ValueError(f"mode must be 'fixed' or 'tolerance', got {self.mode!r}")
+        if not isinstance(self.mode, LoopMode):
+            raise TypeError(f"mode must be a LoopMode (FIXED or TOLERANCE), got {self.mode!r}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be at least 1, got {self.max_iterations}")
 
@@ -159,7 +167,7 @@ class LevenbergMarquardt:
             differentiable: bool = False) -> Solution:
         """Iterate from ``x0``; ``differentiable`` asks for a reverse-differentiable loop."""
         state = self.init(problem, x0, data)
-        if self.mode == "fixed":
+        if self.mode is LoopMode.FIXED:
             state, _ = jax.lax.scan(lambda s, _: (self.step(problem, s, data), None), state, None,
                                     length=self.max_iterations)
         elif differentiable:

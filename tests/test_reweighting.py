@@ -16,6 +16,7 @@ from dtvsfm_jax.reweighting.pose_loss import SMOOTHING_DEG
 from dtvsfm_jax.reweighting.structured_outliers import moving_object_pairs
 from dtvsfm_jax.reweighting.training import make_batch, make_train_step
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig
+from solvers import LoopMode
 from solvers.lie import se3_exp, so3_exp
 
 
@@ -135,7 +136,7 @@ def trained_step():
         params = model.init(jax.random.key(0), batch.features_r[:1])
         params = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), params)
         optimizer = optax.adam(1e-2)
-        config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=30, mode="tolerance"))
+        config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=30, mode=LoopMode.TOLERANCE))
         step = make_train_step(model, optimizer, config)
         opt_state = optimizer.init(params)
         new_params, _, loss0, grads = step(params, opt_state, batch)

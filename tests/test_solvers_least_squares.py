@@ -1,17 +1,19 @@
 """The Levenberg-Marquardt iteration and its two adjoints on a small structured problem."""
 
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import structured_toy
-from solvers import Implicit, LevenbergMarquardt, Status, Unrolled, solve, tangent_gradient
+from solvers import Hessian, Implicit, LevenbergMarquardt, LoopMode, Status, Unrolled, solve, tangent_gradient
 from solvers.lie import se3_log
 
-TIGHT = LevenbergMarquardt(max_iterations=60, mode="tolerance", rtol=0.0, xtol=1e-13)
-UNROLLED = LevenbergMarquardt(max_iterations=40, mode="fixed", adaptive_damping=False)
+TIGHT = LevenbergMarquardt(max_iterations=60, mode=LoopMode.TOLERANCE, rtol=0.0, xtol=1e-13)
+UNROLLED = LevenbergMarquardt(max_iterations=40, mode=LoopMode.FIXED, adaptive_damping=False)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -71,7 +73,7 @@ def test_gradient_unrolled_matches_finite_differences_and_implicit(x64):
 
 def test_unrolled_gradient_with_respect_to_the_start(x64):
     _, x0, data = structured_toy.make(noise=0.5)
-    few = LevenbergMarquardt(max_iterations=2, mode="fixed", adaptive_damping=False)
+    few = LevenbergMarquardt(max_iterations=2, mode=LoopMode.FIXED, adaptive_damping=False)
 
     def loss(s):
         start = x0._replace(locals=(x0.locals[0] * (1.0 + s), x0.locals[1]))
@@ -86,7 +88,7 @@ def test_vmap_equals_loop(x64):
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
     x0 = stack([p[0] for p in problems])
     data = stack([p[1] for p in problems])
-    solver = LevenbergMarquardt(max_iterations=8, mode="tolerance")
+    solver = LevenbergMarquardt(max_iterations=8, mode=LoopMode.TOLERANCE)
     batched = jax.jit(jax.vmap(lambda x, d: solve(structured_toy.PROBLEM, x, d, solver)))(x0, data)
     for i, (x0_i, data_i) in enumerate(problems):
         single = run(x0_i, data_i, solver, Implicit())
@@ -148,3 +150,13 @@ def test_status_codes_name_the_outcome():
     assert names == [(0, "converged"), (1, "max_iterations"), (2, "nonfinite"), (3, "no_data")]
     assert Status(int(jnp.asarray(Status.NO_DATA, jnp.int32))) is Status.NO_DATA
     assert Status.NONFINITE.message.startswith("the initial cost was not finite")
+
+
+def test_loop_mode_and_hessian_are_enumerations():
+    """Strings are refused (no aliases); the members serialise to JSON as their names' values."""
+    with pytest.raises(TypeError, match="LoopMode"):
+        LevenbergMarquardt(mode="fixed")
+    with pytest.raises(TypeError, match="Hessian"):
+        Implicit(hessian="exact")
+    assert json.dumps({"mode": LoopMode.TOLERANCE, "hessian": Hessian.GAUSS_NEWTON}) == (
+        '{"mode": "tolerance", "hessian": "gauss_newton"}')

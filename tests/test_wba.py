@@ -12,7 +12,7 @@ import optimistix as optx
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
-from solvers import (PoseAndExtras, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
+from solvers import (LoopMode, PoseAndExtras, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
                      newton_step)
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_exp, se3_inverse, so3_log
@@ -67,7 +67,7 @@ def direction_error(T, T_true):
 
 
 SMALL = dict(height=12, width=16)
-CONVERGE = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=40, mode="tolerance", rtol=0.0))
+CONVERGE = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=40, mode=LoopMode.TOLERANCE, rtol=0.0))
 UNROLLED = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=20, adaptive_damping=False),
                      adjoint=Unrolled())
 

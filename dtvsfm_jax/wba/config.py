@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from dtvsfm_jax.geometry import MIN_DEPTH
-from solvers import AbstractAdjoint, Implicit, LevenbergMarquardt
+from solvers import AbstractAdjoint, Implicit, LevenbergMarquardt, LoopMode
 
 #: The WBA's Levenberg-Marquardt: 10 iterations of ``lax.scan``, damping from ``1e-4``,
 #: doubled after a rejected step and halved after an accepted one. The classic x10 / x0.1
@@ -13,7 +13,7 @@ from solvers import AbstractAdjoint, Implicit, LevenbergMarquardt
 #: and crawl (pose errors still falling after 40 iterations on synthetic pairs); on the
 #: benchmark problems of ``benchmarks/solver_speed.py`` both schedules reach the same cost
 #: in 10 iterations. Variants: ``dataclasses.replace(WBA_SOLVER, max_iterations=5)``.
-WBA_SOLVER = LevenbergMarquardt(max_iterations=10, mode="fixed", initial_damping=1e-4, damping_increase=2.0,
+WBA_SOLVER = LevenbergMarquardt(max_iterations=10, mode=LoopMode.FIXED, initial_damping=1e-4, damping_increase=2.0,
                                 damping_decrease=0.5, rtol=1e-10, atol=0.0)
 
 
