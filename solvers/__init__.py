@@ -26,15 +26,15 @@ and a ``jit`` that applies them).
 """
 
 from solvers.adjoints import AbstractAdjoint, Hessian, Implicit, Unrolled
-from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
+from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, newton_step,
                                solve_arrowhead, solve_reduced)
 from solvers.least_squares import solve
 from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, LoopMode, Solution
 from solvers.manifold import Manifold
 from solvers.pose_and_extras import PoseAndExtras
 from solvers.status import Status
-from solvers.structured_problem import (ProblemData, StructuredProblem, Variables, exact_system, gauss_newton_system,
-                                        tangent_cost, tangent_gradient)
+from solvers.structured_problem import (ProblemData, StructuredProblem, Trial, Variables, exact_system,
+                                        gauss_newton_system, tangent_cost, tangent_gradient)
 
 __all__ = [
     "AbstractAdjoint",
@@ -50,6 +50,7 @@ __all__ = [
     "Solution",
     "Status",
     "StructuredProblem",
+    "Trial",
     "Unrolled",
     "Variables",
     "damp",
@@ -57,7 +58,6 @@ __all__ = [
     "exact_system",
     "gauss_newton_system",
     "global_damping",
-    "local_floor",
     "newton_step",
     "solve",
     "solve_arrowhead",

@@ -31,7 +31,7 @@ dispatches to it. The two adjoints:
   ``sum w r d^2 r`` terms and is exact only for zero-residual solutions. ``H`` must be
   non-singular: any gauge freedom of the objective has to be fixed by the prior
   (:mod:`solvers.structured_problem`); locals without data (zero weight) get the damping
-  floor of :mod:`solvers.arrowhead` and a zero adjoint.
+  ridge of :mod:`solvers.arrowhead` and a zero adjoint.
 """
 
 from __future__ import annotations

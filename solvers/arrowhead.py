@@ -27,12 +27,14 @@ formed.
 Damping (Levenberg-Marquardt, Marquardt's diagonal scaling) replaces the diagonals by::
 
     H_pp~ = H_pp + lambda * diag(max(diag(H_pp), floor_p))
-    H_dd~ = H_dd + lambda * max(H_dd, 0) + floor_d
+    H_dd~ = H_dd + (lambda + rho) * max(H_dd, 0) + tiny
 
-with dtype-dependent floors: ``floor_d = rho * max(max_i H_dd[i], tiny)`` keeps every site's
-division defined (a site with zero weight has ``H_dd = 0``, ``H_pd = 0``, ``x_d = 0`` and
-gets ``dd = 0``), ``floor_p = rho * max(mean(diag(H_pp)), tiny)``; ``rho = 1e2 * eps``
-of the dtype.
+with ``rho = 1e2 * eps`` and ``tiny`` the smallest normal number of the dtype and
+``floor_p = rho * max(mean(diag(H_pp)), tiny)``. The local ridge is per site, so damping a
+site needs nothing from the others (no pass over the sites for a maximum): ``rho`` keeps
+the Schur complement of a site strictly positive also at ``lambda = 0``, and ``tiny``
+keeps the division defined where ``H_dd = 0`` (a site with zero weight has ``H_dd = 0``,
+``H_pd = 0``, ``x_d = 0`` and gets ``dd = 0``).
 
 The reduced system is solved after symmetric diagonal (Jacobi) scaling,
 ``(D S D + rho I) y = D b``, ``dp = D y`` with ``D = diag(S)^{-1/2}`` (entries of ``diag(S)``
@@ -65,7 +67,7 @@ class ArrowheadSystem(NamedTuple):
 
 
 def _relative_floor(dtype) -> float:
-    """Relative floor ``rho`` used for the damping floors and the reduced-system ridge."""
+    """Relative floor ``rho`` of the local ridge, the global damping floor and the reduced-system ridge."""
     return 1e2 * float(jnp.finfo(dtype).eps)
 
 
@@ -75,27 +77,20 @@ def global_damping(diag_pp: jax.Array, damping: jax.Array) -> jax.Array:
     return damping * jnp.maximum(diag_pp, floor_p)
 
 
-def local_floor(H_dd_max: jax.Array) -> jax.Array:
-    """``floor_d = rho * max(max_i H_dd[i], tiny)`` (a scalar) from ``max_i H_dd[i]`` over every group."""
-    return _relative_floor(H_dd_max.dtype) * jnp.maximum(H_dd_max, jnp.finfo(H_dd_max.dtype).tiny)
-
-
-def damp_local(H_dd: jax.Array, damping: jax.Array, floor_d: jax.Array) -> jax.Array:
-    """``H_dd~ = H_dd + lambda * max(H_dd, 0) + floor_d``, ``(N_g,)``."""
-    return H_dd + damping * jnp.maximum(H_dd, 0.0) + floor_d
+def damp_local(H_dd: jax.Array, damping: jax.Array) -> jax.Array:
+    """``H_dd~ = H_dd + (lambda + rho) * max(H_dd, 0) + tiny``, ``(N_g,)``."""
+    finfo = jnp.finfo(H_dd.dtype)
+    return H_dd + (damping + _relative_floor(H_dd.dtype)) * jnp.maximum(H_dd, 0.0) + finfo.tiny
 
 
 def damp(system: ArrowheadSystem, damping: jax.Array) -> ArrowheadSystem:
     """The damped system ``(H_pp~, H_pd, H_dd~)`` of the module docstring (same gradient)."""
     H_pp = system.H_pp + jnp.diag(global_damping(jnp.diagonal(system.H_pp), damping))
-    if not system.H_dd:  # no group has a local parameter
-        return system._replace(H_pp=H_pp)
-    floor_d = local_floor(jnp.max(jnp.stack([jnp.max(h, initial=0.0) for h in system.H_dd])))
-    return system._replace(H_pp=H_pp, H_dd=tuple(damp_local(h, damping, floor_d) for h in system.H_dd))
+    return system._replace(H_pp=H_pp, H_dd=tuple(damp_local(h, damping) for h in system.H_dd))
 
 
-def _schur_complement(system: ArrowheadSystem, x_p: jax.Array,
-                      x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
+def schur_complement(system: ArrowheadSystem, x_p: jax.Array,
+                     x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
     """``(S (P, P), b (P,))`` of the module docstring for the right-hand side ``(x_p, x_d)``."""
     S = system.H_pp
     b = x_p
@@ -116,7 +111,7 @@ def solve_reduced(S: jax.Array, b: jax.Array) -> jax.Array:
     return D * jnp.linalg.solve(S_scaled, D * b)
 
 
-def _back_substitute(system: ArrowheadSystem, dp: jax.Array, x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
+def back_substitute(system: ArrowheadSystem, dp: jax.Array, x_d: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
     """``dd_i = (x_d[i] - H_pd[:, i]^T dp) / H_dd[i]`` for every group."""
     return tuple((x - dp @ H_pd) / H_dd for H_pd, H_dd, x in zip(system.H_pd, system.H_dd, x_d))
 
@@ -128,9 +123,9 @@ def solve_arrowhead(system: ArrowheadSystem, x_p: jax.Array,
     ``system`` is used as given (damp it first with :func:`damp` where needed).
     Returns ``(dp (P,), dd tuple of (N_g,))``.
     """
-    S, b = _schur_complement(system, x_p, x_d)
+    S, b = schur_complement(system, x_p, x_d)
     dp = solve_reduced(S, b)
-    return dp, _back_substitute(system, dp, x_d)
+    return dp, back_substitute(system, dp, x_d)
 
 
 def newton_step(system: ArrowheadSystem, damping: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:

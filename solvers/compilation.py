@@ -1,7 +1,7 @@
 """XLA compiler options for programs that contain the solver, and a ``jit`` that applies them.
 
 A solver iteration is a handful of reductions over every site (the Schur-reduced
-``6 x 6`` system, the cost, the depth-damping floor). On the CPU, XLA emits a reduction as a
+``6 x 6`` system, the cost, the step size). On the CPU, XLA emits a reduction as a
 scalar loop that adds the sites in their strict IEEE order, so the reduction cannot use
 the vector units; it runs about 3 times slower than the arithmetic it sums. Allowing
 the compiler to reassociate floating-point additions and multiplications

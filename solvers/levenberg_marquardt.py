@@ -1,19 +1,28 @@
 """Levenberg-Marquardt (and plain Gauss-Newton) on a :class:`StructuredProblem`.
 
-One iteration at ``x`` with damping ``lambda``:
+One iteration at ``x`` with damping ``lambda``, the damped Gauss-Newton step
+``(H + lambda D) dx = -g`` (:mod:`solvers.arrowhead`, Schur-reduced):
 
-1. linearise: the Gauss-Newton arrowhead system ``(H, g)`` at ``x`` (once per iteration);
-2. descent direction: the damped Schur-reduced step ``(H + lambda D) dx = -g``
-   (:func:`solvers.arrowhead.newton_step`, or the problem's fused equivalent);
-3. step acceptance: ``x' = x (+) dx``; with adaptive damping the step is accepted when
-   ``f(x')`` is finite and ``f(x') <= f(x)``, and then ``lambda <- max(lambda * decrease,
-   min_damping)``, otherwise ``x`` is kept and ``lambda <- min(lambda * increase,
-   max_damping)``. Without adaptive damping (Gauss-Newton) every finite step is taken
-   and ``lambda`` stays at ``initial_damping``.
+1. trial: the globals' part ``dp`` of the step is already known (from the previous
+   iteration, or from ``init``); :meth:`StructuredProblem.trial` back-substitutes the
+   locals' part ``dd``, moves to ``x' = x (+) (dp, dd)``, evaluates ``f(x')`` and
+   linearises there, returning the next ``dp'`` at ``x'`` for the damping that follows an
+   accepted step;
+2. step acceptance: with adaptive damping the step is accepted when ``f(x')`` is finite
+   and ``f(x') <= f(x)``, and then ``lambda <- max(lambda * decrease, min_damping)`` and
+   ``dp <- dp'``; otherwise ``x`` is kept, ``lambda <- min(lambda * increase,
+   max_damping)`` and ``dp`` is recomputed at ``x`` for the new ``lambda``
+   (:meth:`StructuredProblem.global_step`, a ``lax.cond`` branch taken only on
+   rejection). Without adaptive damping (Gauss-Newton) every finite step is taken and
+   ``lambda`` stays at ``initial_damping``.
+
+So an accepted iteration linearises once, at the trial point, and a problem with a fused
+trial (the two-view bundle adjustment's closed form) passes over its sites once or twice
+per iteration. (Under ``vmap`` the ``lax.cond`` runs both branches.)
 
 Convergence test after an accepted step: ``f(x) - f(x') <= rtol * f(x)``, or
-``f(x') <= atol``, or a small step, ``max |dp| <= xtol`` and ``|dd_i| <= xtol (1 + |d_i|)``
-for every site (``xtol = None``: the square root of the dtype's machine epsilon).
+``f(x') <= atol``, or a small step, ``max |dp| <= xtol`` and ``|d'_i - d_i| <= xtol (1 +
+|d_i|)`` for every site (``xtol = None``: the square root of the dtype's machine epsilon).
 
 The solver has optimistix's shape: an immutable :class:`LMState` pytree and the methods
 ``init`` / ``step`` / ``terminate`` / ``postprocess``; ``run`` drives them with
@@ -34,7 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from solvers.status import Status
-from solvers.structured_problem import ProblemData, StructuredProblem, Variables
+from solvers.structured_problem import ProblemData, StructuredProblem, Trial, Variables
 
 
 class LMState(NamedTuple):
@@ -43,6 +52,7 @@ class LMState(NamedTuple):
     x: Variables
     cost: jax.Array  # f(x), a scalar
     damping: jax.Array  # lambda, a scalar
+    step: jax.Array  # (P,), the globals' part of the damped step at (x, damping)
     iteration: jax.Array  # int32, steps taken
     cost_history: jax.Array  # (max_iterations + 1,), entry k = cost after step k
     status: jax.Array  # int32, a Status code
@@ -106,6 +116,7 @@ class LevenbergMarquardt:
         """The state at ``x0``; the status starts as NO_DATA / NONFINITE where nothing can be solved."""
         dtype = x0.dtype
         cost0 = problem.cost(x0, data)
+        damping = jnp.asarray(self.initial_damping, dtype)
         total_weight = sum(jnp.sum(w) for w in data.weights)
         initial_status = jnp.where(
             total_weight > 0, jnp.where(jnp.isfinite(cost0), Status.MAX_ITERATIONS, Status.NONFINITE), Status.NO_DATA
@@ -113,41 +124,46 @@ class LevenbergMarquardt:
         return LMState(
             x=x0,
             cost=cost0,
-            damping=jnp.asarray(self.initial_damping, dtype),
+            damping=damping,
+            step=problem.global_step(x0, data, damping),
             iteration=jnp.zeros((), jnp.int32),
             cost_history=jnp.full((self.max_iterations + 1,), cost0, dtype),
             status=initial_status,
         )
 
     def step(self, problem: StructuredProblem, state: LMState, data: ProblemData) -> LMState:
-        """One iteration: linearise, damped Schur step, accept or reject (module docstring)."""
-        dp, dd = problem.damped_step(state.x, data, state.damping)
-        x_trial = problem.retract(state.x, dp, dd)
-        cost_trial = problem.cost(x_trial, data)
+        """One iteration: trial of the known step, accept or reject, the next step (module docstring)."""
+        accepted_damping = jnp.maximum(state.damping * self.damping_decrease, self.min_damping)
+        if not self.adaptive_damping:
+            accepted_damping = state.damping
+        trial: Trial = problem.trial(state.x, data, state.step, state.damping,
+                                     accepted_damping.astype(state.damping.dtype))
         solvable = state.status == Status.MAX_ITERATIONS  # neither converged already, nor NO_DATA / NONFINITE
-        finite = jnp.isfinite(cost_trial)
+        finite = jnp.isfinite(trial.cost)
         if self.adaptive_damping:
-            accept = solvable & finite & (cost_trial <= state.cost)
-            damping = jnp.where(
-                accept,
-                jnp.maximum(state.damping * self.damping_decrease, self.min_damping),
-                jnp.minimum(state.damping * self.damping_increase, self.max_damping),
-            ).astype(state.damping.dtype)
+            accept = solvable & finite & (trial.cost <= state.cost)
+            rejected_damping = jnp.minimum(state.damping * self.damping_increase,
+                                           self.max_damping).astype(state.damping.dtype)
+            damping = jnp.where(accept, accepted_damping, rejected_damping).astype(state.damping.dtype)
+            x, step = jax.lax.cond(accept, lambda: (trial.x, trial.next_step),
+                                   lambda: (state.x, problem.global_step(state.x, data, rejected_damping)))
         else:
             accept = solvable & finite
             damping = state.damping
-        decrease = state.cost - cost_trial
+            x = _select(accept, trial.x, state.x)
+            # a rejected (non-finite) trial leaves x and the damping, hence the step, as they were
+            step = jnp.where(accept, trial.next_step, state.step)
+        decrease = state.cost - trial.cost
         xtol = self.xtol if self.xtol is not None else float(jnp.finfo(state.cost.dtype).eps) ** 0.5
-        small_step = jnp.max(jnp.abs(dp)) <= xtol
-        for delta, d in zip(dd, state.x.locals):
-            small_step = small_step & jnp.all(jnp.abs(delta) <= xtol * (1.0 + jnp.abs(d)))
-        met = accept & ((decrease <= self.rtol * state.cost) | (cost_trial <= self.atol) | small_step)
-        new_cost = jnp.where(accept, cost_trial, state.cost)
+        small_step = (jnp.max(jnp.abs(state.step)) <= xtol) & (trial.local_step <= xtol)
+        met = accept & ((decrease <= self.rtol * state.cost) | (trial.cost <= self.atol) | small_step)
+        new_cost = jnp.where(accept, trial.cost, state.cost)
         iteration = state.iteration + 1
         return LMState(
-            x=_select(accept, x_trial, state.x),
+            x=x,
             cost=new_cost,
             damping=damping,
+            step=step,
             iteration=iteration,
             cost_history=state.cost_history.at[iteration].set(new_cost),
             status=jnp.where(met, Status.CONVERGED, state.status).astype(jnp.int32),

@@ -31,9 +31,20 @@ Linearisations (all in tangent coordinates at ``x``, ``F(dp, dd) = f(x (+) (dp, 
   implicit gradients; the Gauss-Newton matrix suffices where the residuals vanish at the
   solution (or where only ``J^T r``-first-order accuracy is wanted).
 
-Both are the reference implementation; a problem may supply ``linearize_fn`` /
-``cost_fn`` / ``damped_step_fn`` (closed-form, faster) that must return the same
-Gauss-Newton system, cost and damped step for the same arguments.
+What the solver asks of a problem (:class:`solvers.LevenbergMarquardt`; ``lambda`` the
+damping of :mod:`solvers.arrowhead`):
+
+* :meth:`StructuredProblem.global_step`: the globals' part ``dp`` of the damped step at
+  ``x``, from the Schur-reduced system (the locals' part is left to the next call);
+* :meth:`StructuredProblem.trial`: given ``dp`` (computed at ``x`` with ``lambda``), the
+  back-substituted ``dd``, the trial point ``x' = x (+) (dp, dd)``, ``f(x')``, and the
+  next global step at ``x'`` for ``lambda'`` (used if ``x'`` is accepted). A fused
+  implementation does all of it in one pass over the sites.
+
+The implementations here, from :func:`gauss_newton_system`, are the reference; a problem
+may supply ``linearize_fn`` / ``cost_fn`` / ``global_step_fn`` / ``trial_fn``
+(closed-form, faster) that must return the same Gauss-Newton system, cost, step and
+trial for the same arguments.
 """
 
 from __future__ import annotations
@@ -44,7 +55,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from solvers.arrowhead import ArrowheadSystem, newton_step
+from solvers.arrowhead import ArrowheadSystem, back_substitute, damp, schur_complement, solve_reduced
 from solvers.manifold import Manifold
 
 
@@ -74,11 +85,26 @@ class ProblemData(NamedTuple):
     prior: Any = None
 
 
+class Trial(NamedTuple):
+    """What :meth:`StructuredProblem.trial` returns.
+
+    ``x`` the trial point ``x (+) (dp, dd)``; ``cost`` ``f`` there (a scalar);
+    ``local_step`` ``max_i |d'_i - d_i| / (1 + |d_i|)`` over every group (a scalar, 0
+    without locals; the step actually taken, after the lower clamp); ``next_step`` the globals' part ``dp'`` ``(P,)`` of the damped step at the trial point.
+    """
+
+    x: Variables
+    cost: jax.Array
+    local_step: jax.Array
+    next_step: jax.Array
+
+
 @dataclasses.dataclass(frozen=True)
 class StructuredProblem:
     """The residual functions (static); see the module docstring.
 
-    The solver asks a problem for :meth:`retract`, :meth:`cost` and :meth:`damped_step`.
+    The solver asks a problem for :meth:`cost`, :meth:`global_step` and :meth:`trial`
+    (module docstring).
 
     Attributes:
       residual_fns: one ``r(globals, local, site_data, shared) -> (m,)`` per site group
@@ -92,9 +118,8 @@ class StructuredProblem:
         ``(x, data) -> (ArrowheadSystem, cost)``.
       cost_fn: optional replacement of the cost from the residual functions,
         ``(x, data) -> f(x)``.
-      damped_step_fn: optional fused replacement of "linearise, damp, Schur-solve",
-        ``(x, data, damping) -> (dp, dd)``; it must return
-        :func:`solvers.arrowhead.newton_step` of :func:`gauss_newton_system`.
+      global_step_fn: optional ``(x, data, damping) -> dp`` (:meth:`global_step`).
+      trial_fn: optional ``(x, data, dp, damping, next_damping) -> Trial`` (:meth:`trial`).
     """
 
     residual_fns: tuple[Callable, ...]
@@ -103,7 +128,8 @@ class StructuredProblem:
     local_lower_bound: float | None = None
     linearize_fn: Callable | None = None
     cost_fn: Callable | None = None
-    damped_step_fn: Callable | None = None
+    global_step_fn: Callable | None = None
+    trial_fn: Callable | None = None
 
     def retract(self, x: Variables, dp: jax.Array, dd: tuple[jax.Array, ...]) -> Variables:
         """``x (+) (dp, dd)`` for ``dp`` ``(P,)`` and ``dd`` a tuple of ``(N_g,)``."""
@@ -118,13 +144,38 @@ class StructuredProblem:
             return self.cost_fn(x, data)
         return _reference_cost(self, x, data)
 
-    def damped_step(self, x: Variables, data: ProblemData,
-                    damping: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
-        """The damped Gauss-Newton step ``(dp (P,), dd tuple of (N_g,))`` at ``x`` (fused where the problem has it)."""
-        if self.damped_step_fn is not None:
-            return self.damped_step_fn(x, data, damping)
+    def global_step(self, x: Variables, data: ProblemData, damping: jax.Array) -> jax.Array:
+        """``dp`` ``(P,)``, the globals' part of the damped Gauss-Newton step at ``x``."""
+        if self.global_step_fn is not None:
+            return self.global_step_fn(x, data, damping)
         system, _ = gauss_newton_system(self, x, data)
-        return newton_step(system, damping)
+        return _reduced_step(system, damping)
+
+    def trial(self, x: Variables, data: ProblemData, dp: jax.Array, damping: jax.Array,
+              next_damping: jax.Array) -> Trial:
+        """The trial point of the step ``dp`` (from :meth:`global_step` with ``damping``) and what follows there.
+
+        ``dd = (-g_d - H_pd^T dp) / H_dd~`` (damped with ``damping``), ``x' = x (+) (dp, dd)``,
+        ``f(x')`` and the next ``dp'`` at ``x'`` with ``next_damping``.
+        """
+        if self.trial_fn is not None:
+            return self.trial_fn(x, data, dp, damping, next_damping)
+        dd = ()
+        if self.residual_fns:
+            system, _ = gauss_newton_system(self, x, data)
+            dd = back_substitute(damp(system, damping), dp, tuple(-g for g in system.g_d))
+        moved = self.retract(x, dp, dd)
+        system, cost = gauss_newton_system(self, moved, data)
+        local_step = jnp.zeros((), x.dtype)
+        for new, old in zip(moved.locals, x.locals):
+            local_step = jnp.maximum(local_step, jnp.max(jnp.abs(new - old) / (1.0 + jnp.abs(old)), initial=0.0))
+        return Trial(moved, cost, local_step, _reduced_step(system, next_damping))
+
+
+def _reduced_step(system: ArrowheadSystem, damping: jax.Array) -> jax.Array:
+    """``dp`` of the damped step ``H~ [dp; dd] = -g`` (Schur-reduced, without the back-substitution)."""
+    S, b = schur_complement(damp(system, damping), -system.g_p, tuple(-g for g in system.g_d))
+    return solve_reduced(S, b)
 
 
 def _local_groups(problem: StructuredProblem, x: Variables, data: ProblemData):

@@ -114,15 +114,23 @@ def test_closed_form_equals_autodiff_and_schur_equals_dense(x64):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9 * float(jnp.max(jnp.abs(b))))
     np.testing.assert_allclose(fast_cost, ref_cost, rtol=1e-12)
     np.testing.assert_allclose(jax.jit(closed.cost_fn)(x, data), ref_cost, rtol=1e-12)
-    fused_step = jax.jit(closed.damped_step_fn)
+    global_step = jax.jit(closed.global_step_fn)
+    closed_trial, reference_trial = jax.jit(closed.trial_fn), jax.jit(autodiff.trial)
     for damping in (0.0, 1e-5, 1e-2, 1.0, 1e2):
         H, g = dense_matrix(damp(ref, damping))
         dense_step = jnp.linalg.solve(H, -g)
         scale = float(jnp.max(jnp.abs(dense_step)))
         dp, dd = jax.jit(newton_step)(ref, damping)
         np.testing.assert_allclose(jnp.concatenate([dp, *dd]), dense_step, rtol=1e-7, atol=1e-9 * scale)
-        dp, dd = fused_step(x, data, damping)
-        np.testing.assert_allclose(jnp.concatenate([dp, *dd]), dense_step, rtol=1e-7, atol=1e-9 * scale)
+        dp = global_step(x, data, damping)
+        np.testing.assert_allclose(dp, dense_step[:6], rtol=1e-7, atol=1e-9 * scale)
+        # the trial moves the depths by the dense step's dd (clamped) and matches the reference trial
+        fast, reference = (trial(x, data, dp, damping, 0.5 * damping)
+                           for trial in (closed_trial, reference_trial))
+        moved = jnp.maximum(jnp.concatenate(x.locals) + dense_step[6:], WBAConfig().min_depth)
+        np.testing.assert_allclose(jnp.concatenate(fast.x.locals), moved, rtol=1e-9, atol=1e-9 * scale)
+        for a, b in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(reference)):
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
 
 
 def test_converged_solution_equals_optimistix(x64):

@@ -49,11 +49,11 @@ import jax
 import jax.numpy as jnp
 
 from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_points
-from dtvsfm_jax.wba.closed_form import (Direction, direction_blocks, direction_cost, direction_depth_step,
-                                        direction_max_H_dd, direction_reduced, translational_parallax)
+from dtvsfm_jax.wba.closed_form import (Direction, ReducedShare, direction_blocks, direction_cost, direction_reduced,
+                                        direction_trial, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
-from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Variables, global_damping,
-                     local_floor, solve, solve_reduced)
+from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Trial, Variables,
+                     global_damping, solve, solve_reduced)
 from solvers.lie import se3_inverse
 
 
@@ -115,30 +115,46 @@ def _closed_form_cost(x: Variables, data: ProblemData, min_depth):
     return total
 
 
-def _gauge_jacobian(x: Variables, data: ProblemData):
+def _gauge_jacobian(pose_and_extras: PoseAndExtras, data: ProblemData):
     """``J_prior = sqrt(mu) (t, 0)`` for the left update (module docstring)."""
-    t = x.globals.pose[:3, 3]
+    t = pose_and_extras.pose[:3, 3]
     return data.prior * jnp.concatenate([t, jnp.zeros_like(t)])
 
 
-def _closed_form_damped_step(x: Variables, data: ProblemData, damping, min_depth):
-    """The damped Schur-reduced step, fused (:mod:`dtvsfm_jax.wba.closed_form`)."""
-    directions = _directions(x, data, min_depth)
-    floor_d = local_floor(jnp.max(jnp.stack([direction_max_H_dd(direction) for direction in directions])))
-    J_prior = _gauge_jacobian(x, data)
-    S = jnp.outer(J_prior, J_prior)
-    b = -J_prior * _gauge_residual(x.globals, data.prior)[0]
-    diag_pp = J_prior * J_prior
-    for direction in directions:
-        share = direction_reduced(direction, damping, floor_d)
-        S, b, diag_pp = S + share.S, b + share.b, diag_pp + share.diag_pp
-    dp = solve_reduced(S + jnp.diag(global_damping(diag_pp, damping)), b)
-    dd = tuple(direction_depth_step(direction, damping, floor_d, dp) for direction in directions)
-    return dp, dd
+def _prior_share(pose_and_extras: PoseAndExtras, data: ProblemData) -> ReducedShare:
+    """The gauge prior's ``(J^T J, -J^T r, diag(J^T J))`` (it has no local block)."""
+    J_prior = _gauge_jacobian(pose_and_extras, data)
+    r_prior = _gauge_residual(pose_and_extras, data.prior)[0]
+    return ReducedShare(jnp.outer(J_prior, J_prior), -J_prior * r_prior, J_prior * J_prior)
+
+
+def _solve_shares(shares, damping):
+    """``dp`` from the summed shares of the reduced system, Marquardt-damped with ``damping``."""
+    S, b, diag_pp = (sum(parts) for parts in zip(*shares))
+    return solve_reduced(S + jnp.diag(global_damping(diag_pp, damping)), b)
+
+
+def _closed_form_global_step(x: Variables, data: ProblemData, damping, min_depth):
+    """``dp`` of the damped Schur-reduced step, one fused pass per direction."""
+    shares = [direction_reduced(direction, damping) for direction in _directions(x, data, min_depth)]
+    return _solve_shares([_prior_share(x.globals, data)] + shares, damping)
+
+
+def _closed_form_trial(x: Variables, data: ProblemData, dp, damping, next_damping, min_depth) -> Trial:
+    """:meth:`solvers.StructuredProblem.trial`, one fused pass per direction (:func:`direction_trial`)."""
+    moved_globals = x.globals.retract(dp)
+    trials = [direction_trial(direction, dp, moved_globals.pose, damping, next_damping)
+              for direction in _directions(x, data, min_depth)]
+    prior = _gauge_residual(moved_globals, data.prior)[0]
+    shares = [_prior_share(moved_globals, data)] + [trial.share for trial in trials]
+    return Trial(x=Variables(moved_globals, tuple(trial.depth for trial in trials)),
+                 cost=0.5 * prior * prior + sum(trial.cost for trial in trials),
+                 local_step=jnp.max(jnp.stack([trial.local_step for trial in trials])),
+                 next_step=_solve_shares(shares, next_damping))
 
 
 def _closed_form_linearize(x: Variables, data: ProblemData, min_depth):
-    J_prior = _gauge_jacobian(x, data)
+    J_prior = _gauge_jacobian(x.globals, data)
     r_prior = _gauge_residual(x.globals, data.prior)[0]
     H_pp, g_p, total = jnp.outer(J_prior, J_prior), J_prior * r_prior, 0.5 * r_prior**2
     H_pd, H_dd, g_d = [], [], []
@@ -169,7 +185,9 @@ def wba_problem(config: WBAConfig) -> StructuredProblem:
         local_lower_bound=md,
         linearize_fn=(lambda x, data: _closed_form_linearize(x, data, md)) if closed else None,
         cost_fn=(lambda x, data: _closed_form_cost(x, data, md)) if closed else None,
-        damped_step_fn=(lambda x, data, damping: _closed_form_damped_step(x, data, damping, md)) if closed else None,
+        global_step_fn=(lambda x, data, damping: _closed_form_global_step(x, data, damping, md)) if closed else None,
+        trial_fn=(lambda x, data, dp, damping, next_damping: _closed_form_trial(x, data, dp, damping, next_damping, md))
+        if closed else None,
     )
 
 

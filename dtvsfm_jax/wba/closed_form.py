@@ -28,8 +28,7 @@ Depth derivative: ``dX/dZ = A rho``, ``J_Z = g . (A rho)``. Points with ``X_z <=
 get zero weight (as in the reference, whose residual is zero there).
 
 Fused Schur reduction. With ``J`` the site's 2x6 pose Jacobian, ``j`` its depth column
-(2,), ``H_dd = w |j|^2`` and ``H_dd~ = H_dd + lambda max(H_dd, 0) + floor_d`` (its damping,
-:func:`solvers.damp_local`), the site's share of the reduced system is::
+(2,), ``H_dd = w |j|^2`` and ``H_dd~`` its damped value (:func:`solvers.damp_local`), the site's share of the reduced system is::
 
     S_i = J^T M J,   b_i = -J^T M e,   M = w I - (w^2 / H_dd~) j j^T        (2x2)
 
@@ -140,7 +139,7 @@ class ReducedShare(NamedTuple):
 def _own_pass(*operands):
     """The operands behind an optimisation barrier, so that this pass shares nothing with others.
 
-    Every pass over the sites (depth floor, reduction, depth step, cost) recomputes the
+    Every pass over the sites (reduction, trial, cost) recomputes the
     projection and the Jacobian rows from ``(T, depth, sites, weights)``. Without the
     barrier XLA's common-subexpression elimination merges those computations across the
     passes of an iteration and then materialises dozens of ``(N,)`` intermediates in
@@ -233,64 +232,117 @@ def direction_blocks(direction: Direction) -> DirectionBlocks:
     return DirectionBlocks(H_pp, H_pd, H_dd, g_p, g_d, cost)
 
 
-def direction_max_H_dd(direction: Direction):
-    """``max_i H_dd[i]`` of one direction (the scale of the depth damping floor)."""
-    (direction,) = _own_pass(direction)
-    _, _, J_u_Z, J_v_Z, _, _, w = direction_terms(direction)
-    return jnp.max(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), initial=0.0)
-
-
 @jax.custom_jvp
-def _fused_sums(arrays):
-    """``[sum(a) for a in arrays]`` as one variadic reduction.
+def _fused_reduction(sums, maxima):
+    """``([sum(a) for a in sums], [max(a) for a in maxima])`` as one variadic reduction.
 
     XLA evaluates the producers of every operand once per site in a single loop; separate
-    ``jnp.sum`` calls would each re-read (or recompute) the per-site terms. The derivative
-    is the plain sum of the tangents (which JAX can also transpose for reverse mode).
+    ``jnp.sum`` / ``jnp.max`` calls would each re-read (or recompute) the per-site terms.
+    The derivative of a sum is the sum of the tangents (which JAX can also transpose for
+    reverse mode); the maxima (step sizes for a convergence test) have none.
     """
-    zeros = tuple(jnp.zeros((), a.dtype) for a in arrays)
-    return jax.lax.reduce(tuple(arrays), zeros, lambda x, y: tuple(u + v for u, v in zip(x, y)), (0,))
+    operands = tuple(sums) + tuple(maxima)
+    n = len(sums)
+    inits = tuple(jnp.zeros((), a.dtype) for a in sums) + tuple(jnp.full((), -jnp.inf, a.dtype) for a in maxima)
+
+    def combine(x, y):
+        return tuple(u + v for u, v in zip(x[:n], y[:n])) + tuple(jnp.maximum(u, v) for u, v in zip(x[n:], y[n:]))
+
+    out = jax.lax.reduce(operands, inits, combine, (0,))
+    return out[:n], out[n:]
 
 
-@_fused_sums.defjvp
-def _fused_sums_jvp(primals, tangents):
-    (arrays,), (arrays_dot,) = primals, tangents
-    return _fused_sums(arrays), tuple(jnp.sum(t) for t in arrays_dot)
+@_fused_reduction.defjvp
+def _fused_reduction_jvp(primals, tangents):
+    (sums, maxima), (sums_dot, _) = primals, tangents
+    out = _fused_reduction(sums, maxima)
+    return out, (tuple(jnp.sum(t) for t in sums_dot), tuple(jnp.zeros_like(m) for m in out[1]))
 
 
-def direction_reduced(direction: Direction, damping, floor_d) -> ReducedShare:
-    """This direction's share ``(S_schur, b, diag(H_pp))`` of the reduced system (module docstring).
+def _reduction_terms(terms: DirectionTerms, damping):
+    """The per-site products whose sums are ``S_schur``, ``-b`` and the extra diagonal (module docstring).
 
-    The 21 entries of ``S_schur``, the 6 of ``b`` and the 6 of the extra diagonal term
-    are sums over sites of products of the feature rows, taken in one fused pass.
+    Returns ``(pairs, products)``: ``pairs`` the ``(k, l)`` index of each Gram entry
+    (``k <= l``, ``l = P`` for the right-hand side), then ``P`` diagonal extras.
     """
-    direction, damping, floor_d = _own_pass(direction, damping, floor_d)
-    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)
+    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = terms
+    P = len(J_u)
     j2 = J_u_Z * J_u_Z + J_v_Z * J_v_Z
-    c = w * j2 / damp_local(w * j2, damping, floor_d)
+    c = w * j2 / damp_local(w * j2, damping)
     has_j = j2 > 0
     inv_norm = jax.lax.rsqrt(jnp.where(has_j, j2, jnp.ones_like(j2)))
     unit_u = jnp.where(has_j, J_u_Z * inv_norm, jnp.ones_like(j2))
     unit_v = jnp.where(has_j, J_v_Z * inv_norm, jnp.zeros_like(j2))
-    rows_u, rows_v = J_u + (e_u,), J_v + (e_v,)
+    rows_u, rows_v = tuple(J_u) + (e_u,), tuple(J_v) + (e_v,)
     along = [unit_u * a + unit_v * b for a, b in zip(rows_u, rows_v)]  # u^T [J | e]
     normal = [unit_u * b - unit_v * a for a, b in zip(rows_u, rows_v)]  # n^T [J | e], n = (-u_v, u_u)
     w_rest = w * jnp.maximum(1.0 - c, 0.0)
-    pairs = [(k, l) for k in range(7) for l in range(k, 7) if k < 6]
+    pairs = [(k, l) for k in range(P) for l in range(k, P + 1)]
     products = [w * normal[k] * normal[l] + w_rest * along[k] * along[l] for k, l in pairs]
-    products += [c * w * along[k] * along[k] for k in range(6)]
-    sums = _fused_sums(tuple(products))
+    products += [c * w * along[k] * along[k] for k in range(P)]
+    return pairs, products
+
+
+def _reduced_share(pairs, sums, P) -> ReducedShare:
+    """The :class:`ReducedShare` from the sums of :func:`_reduction_terms`' products."""
     gram = dict(zip(pairs, sums[:len(pairs)]))
-    S = jnp.stack([jnp.stack([gram[min(k, l), max(k, l)] for l in range(6)]) for k in range(6)])
-    b = -jnp.stack([gram[k, 6] for k in range(6)])
+    S = jnp.stack([jnp.stack([gram[min(k, l), max(k, l)] for l in range(P)]) for k in range(P)])
+    b = -jnp.stack([gram[k, P] for k in range(P)])
     return ReducedShare(S, b, jnp.diagonal(S) + jnp.stack(sums[len(pairs):]))
 
 
-def direction_depth_step(direction: Direction, damping, floor_d, dp):
-    """Back-substituted depth step ``dd = -w j^T (e + J dp) / H_dd~`` of one direction."""
-    direction, damping, floor_d, dp = _own_pass(direction, damping, floor_d, dp)
-    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)
-    H_dd = damp_local(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), damping, floor_d)
-    lin_u = e_u + sum(dp[k] * J_u[k] for k in range(6))
-    lin_v = e_v + sum(dp[k] * J_v[k] for k in range(6))
+def direction_reduced(direction: Direction, damping) -> ReducedShare:
+    """This direction's share ``(S_schur, b, diag(H_pp))`` of the reduced system (module docstring).
+
+    The entries of ``S_schur``, of ``b`` and of the extra diagonal term are sums over
+    sites of products of the feature rows, taken in one fused pass.
+    """
+    direction, damping = _own_pass(direction, damping)
+    terms = direction_terms(direction)
+    pairs, products = _reduction_terms(terms, damping)
+    sums, _ = _fused_reduction(tuple(products), ())
+    return _reduced_share(pairs, sums, len(terms.J_u))
+
+
+def _depth_step(terms: DirectionTerms, damping, dp):
+    """``dd = -w j^T (e + J dp) / H_dd~`` from one direction's terms."""
+    J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = terms
+    H_dd = damp_local(w * (J_u_Z * J_u_Z + J_v_Z * J_v_Z), damping)
+    lin_u = e_u + sum(dp[k] * J_u[k] for k in range(len(J_u)))
+    lin_v = e_v + sum(dp[k] * J_v[k] for k in range(len(J_v)))
     return -w * (J_u_Z * lin_u + J_v_Z * lin_v) / H_dd
+
+
+class DirectionTrial(NamedTuple):
+    """One direction's part of a Levenberg-Marquardt trial (:func:`direction_trial`).
+
+    ``depth`` (N,) the trial depths; ``cost`` ``1/2 sum w |e|^2`` there; ``share`` the
+    :class:`ReducedShare` there (damped with the next damping); ``local_step``
+    ``max_i |d'_i - d_i| / (1 + |d_i|)``.
+    """
+
+    depth: jnp.ndarray
+    cost: jnp.ndarray
+    share: ReducedShare
+    local_step: jnp.ndarray
+
+
+def direction_trial(direction: Direction, dp, T_trial, damping, next_damping) -> DirectionTrial:
+    """Depth step at ``direction``, trial point, cost and reduced share there, in one pass.
+
+    ``dp`` is the global step computed at ``direction`` with ``damping``; the depths move
+    by the back-substituted ``dd`` (clamped at ``min_depth``) and the pose to ``T_trial``
+    (``exp(dp) T``); the trial's share of the next reduced system is damped with
+    ``next_damping``.
+    """
+    direction, dp, T_trial, damping, next_damping = _own_pass(direction, dp, T_trial, damping, next_damping)
+    dd = _depth_step(direction_terms(direction), damping, dp)
+    depth = jnp.maximum(direction.depth + dd, direction.min_depth)
+    moved = dataclasses.replace(direction, T=T_trial, depth=depth)
+    terms = direction_terms(moved)
+    pairs, products = _reduction_terms(terms, next_damping)
+    residual = terms.w * (terms.e_u * terms.e_u + terms.e_v * terms.e_v)
+    relative_step = jnp.abs(depth - direction.depth) / (1.0 + jnp.abs(direction.depth))
+    sums, (local_step,) = _fused_reduction(tuple(products) + (residual,), (relative_step,))
+    return DirectionTrial(depth, 0.5 * sums[-1], _reduced_share(pairs, sums[:-1], len(terms.J_u)),
+                          jnp.maximum(local_step, 0.0))
