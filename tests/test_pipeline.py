@@ -17,10 +17,14 @@ from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import (JAX_RANSAC, HostRansacConfig, MaskConfig, RefinementConfig, SampleConfig,
                                         replace_fields)
+from dtvsfm_jax.pipeline.bundle_refinement import first_bundle_adjustment, refinement_rounds
 from dtvsfm_jax.pipeline.correspondences import (cell_index, confident_inlier_mask, epipolar_inliers,
                                                  sample_grid_correspondences, sample_grid_jax)
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches
+from dtvsfm_jax.pipeline.post_flow import refine_initial_pose_jit, weighted_evidence
 from dtvsfm_jax.pipeline.refinement import mix_flow, rbf_reweight, refine_sites
+from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
 
@@ -123,6 +127,32 @@ def test_pipeline_recovers_pose_from_noisy_flow(pair):
     relative = np.abs(result.depth_r[good] * scale - pair.depth_r[good]) / pair.depth_r[good]
     assert np.median(relative) < 0.05
     assert set(result.timings_ms) >= {"flow", "ransac", "wba_and_refinement"}
+
+
+def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_function(pair):
+    """The mask, round 0 and the refinement rounds, each compiled alone (as
+    benchmarks/pipeline_speed.py times them), give refine_initial_pose's masks, poses and depths."""
+    config = PipelineConfig(refinement=RefinementConfig(iterations=1))
+    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
+    sparse = padded_sparse_matches(None)
+    K = jnp.asarray(pair.K, jnp.float32)
+    initial = host_initial_pose(flow, None, pair.K, pair.K, config).initial
+    whole = refine_initial_pose_jit(flow, initial, K, K, sparse, config=config)
+    evidence = solver_jit(weighted_evidence, static_argnames="config")(flow, initial, K, K, sparse, config=config)
+    first = solver_jit(first_bundle_adjustment, static_argnames=("wba", "depth_start"))(
+        initial.T, evidence.forward, evidence.backward, K, K, wba=config.wba, depth_start=config.wba_depth_start)
+    split = solver_jit(refinement_rounds, static_argnames=("refinement", "wba"))(
+        first, evidence.forward, evidence.backward, K, K, refinement=config.refinement, wba=config.wba)
+    assert bool(whole.success)
+    errors = pose_error(np.asarray(whole.T), pair.T_0to1, sign_ambiguous=False)
+    assert errors.rotation < 0.2 and errors.translation < 1.0
+    np.testing.assert_array_equal(evidence.mask_r, whole.mask_r)
+    np.testing.assert_array_equal(evidence.mask_s, whole.mask_s)
+    np.testing.assert_allclose(split.history.T, whole.history.T, atol=1e-5)
+    np.testing.assert_allclose(split.history.cost, whole.history.cost, rtol=1e-5)
+    np.testing.assert_allclose(split.T, whole.T, atol=1e-5)
+    np.testing.assert_allclose(split.depth_r, whole.depth_r, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(split.depth_s, whole.depth_s, rtol=1e-4, atol=1e-6)
 
 
 def test_refinement_downweights_confident_outliers(pair):

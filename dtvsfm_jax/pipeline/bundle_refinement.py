@@ -13,7 +13,9 @@ adjustment again, warm-started from the previous solution. ``Z`` is the previous
 round's WBA depth, or, given the depth network's inputs, the network's depth at the
 previous round's pose (:mod:`.refinement_depth`); the warm start uses the WBA depth
 either way. Rounds ``1..N`` are a
-``lax.scan``, so the compiled program does not grow with ``N``.
+``lax.scan``, so the compiled program does not grow with ``N``. Round 0
+(:func:`first_bundle_adjustment`) and rounds ``1..N`` (:func:`refinement_rounds`) are
+functions of their own; :func:`bundle_adjust_and_refine` composes them in one jit.
 
 Sites are the ``H * W`` pixels of each image, followed by optional extra sites (sparse
 matches) with their own weights; every round re-weights and mixes the extra sites' targets
@@ -37,7 +39,7 @@ from dtvsfm_jax.geometry import bilinear_sample, pixel_grid, triangulate_depth
 from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
-from dtvsfm_jax.wba import WBAConfig, solve_wba
+from dtvsfm_jax.wba import WBAConfig, WBAResult, solve_wba
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -101,44 +103,79 @@ def _lower_cost(first, second):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(use_second, b, a), first, second)
 
 
-@partial(solver_jit, static_argnames=("refinement", "wba", "depth_start"))
-def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backward: DirectionSites, K_r: jax.Array,
-                             K_s: jax.Array, refinement: RefinementConfig, wba: WBAConfig, depth_start: str = "both",
-                             depth_network: DepthNetworkInputs | None = None) -> RefinedGeometry:
-    """WBA, then ``refinement.iterations`` rounds of induced-flow refinement and WBA.
+class FirstAdjustment(NamedTuple):
+    """Round 0 (:func:`first_bundle_adjustment`): the solution of the start with the lower final cost.
+
+    ``solution`` the bundle adjustment's result (pose ``T``, site depths of both views,
+    cost, status, parallax flag); ``record`` its entry of the history; ``observed_r``,
+    ``observed_s`` ``(H * W,)`` True where the round gave the pixel a positive weight.
+    """
+
+    solution: WBAResult
+    record: RefinementHistory
+    observed_r: jnp.ndarray
+    observed_s: jnp.ndarray
+
+
+@partial(solver_jit, static_argnames=("wba", "n_dense"))
+def _solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s, K_r, K_s, wba: WBAConfig, n_dense: int):
+    """One bundle adjustment from ``T`` and the site depths: ``(solution, record, observed pixels of both views)``.
+
+    Jitted on its own so that the rounds, whose arguments have the same shapes, share one
+    trace (and one lowering) of the solver: tracing the solver takes seconds, and a run
+    whose compiled programs come from the persistent cache still traces them.
+    """
+    solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba)
+    record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
+    observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
+    return solution, record, observed
+
+
+def first_bundle_adjustment(T_init: jax.Array, forward: DirectionSites, backward: DirectionSites, K_r: jax.Array,
+                            K_s: jax.Array, wba: WBAConfig, depth_start: str = "both") -> FirstAdjustment:
+    """Round 0: the WBA of the predicted flow and weights from ``depth_start`` (module docstring).
 
     Args:
       T_init: ``(4, 4)`` initial pose (RANSAC).
       forward, backward: the reference-to-source and source-to-reference evidence; the
         extra sites' count ``M`` may be 0.
       K_r, K_s: ``(3, 3)`` intrinsics.
-      refinement: rounds, referee depth, RBF width and flow mix.
-      wba: the bundle adjustment of every round.
-      depth_start: "both", "triangulated" or "ones" (module docstring).
-      depth_network: the depth network and the two images; needed (and used) when
-        ``refinement.depth`` is "network".
+      wba: the bundle adjustment.
+      depth_start: "both", "triangulated" or "ones"; with "both" the solution of the
+        lower final cost (finite first) is kept.
     """
     if depth_start not in DEPTH_STARTS:
         raise ValueError(f"depth_start must be one of {DEPTH_STARTS}, got {depth_start!r}")
+    height, width = forward.weight.shape
+    T_init = T_init.astype(forward.flow.dtype)
+    sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
+    T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
+    starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
+    rounds = [_solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s),
+                           K_r, K_s, wba, height * width)
+              for start in starts]
+    solution, record, (observed_r, observed_s) = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
+    return FirstAdjustment(solution, record, observed_r, observed_s)
+
+
+def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward: DirectionSites, K_r: jax.Array,
+                      K_s: jax.Array, refinement: RefinementConfig, wba: WBAConfig,
+                      depth_network: DepthNetworkInputs | None = None) -> RefinedGeometry:
+    """Rounds ``1..N`` after :func:`first_bundle_adjustment`, and the output geometry (module docstring).
+
+    Args:
+      first: round 0's solution, warm start of round 1.
+      forward, backward, K_r, K_s: the evidence and intrinsics round 0 was given.
+      refinement: rounds, referee depth, RBF width and flow mix.
+      wba: the bundle adjustment of every round.
+      depth_network: the depth network and the two images; needed (and used) when
+        ``refinement.depth`` is "network".
+    """
     if (refinement.depth == "network") != (depth_network is not None):
         raise ValueError("depth_network is needed exactly when refinement.depth is 'network'")
     height, width = forward.weight.shape
     n_dense = height * width
-    T_init = T_init.astype(forward.flow.dtype)
-
-    def solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s):
-        solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba)
-        record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
-        observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
-        return solution, record, observed
-
-    # Round 0: the predicted flow and weights, from one start or from both (lower final cost wins).
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
-    T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
-    starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
-    rounds = [solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s))
-              for start in starts]
-    first, record0, observed0 = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
 
     def referee_depths(T, site_depth_r, site_depth_s):
         """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
@@ -164,15 +201,41 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
         refine = partial(refine_sites, to_size=(height, width), sigma=refinement.rbf_sigma, alpha=refinement.flow_mix)
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
-        solution, record, observed = solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s)
+        solution, record, observed = _solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s, K_r, K_s,
+                                                  wba, n_dense)
         return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
 
+    start = first.solution
     (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(
-        one_round, (first.T, first.depth_r, first.depth_s), None, length=refinement.iterations)
-    history = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), record0, history)
-    parallax = jnp.concatenate([first.parallax_ok[None], parallax])
-    observed_r = jnp.concatenate([observed0[0][None], observed_r])
-    observed_s = jnp.concatenate([observed0[1][None], observed_s])
+        one_round, (start.T, start.depth_r, start.depth_s), None, length=refinement.iterations)
+    history = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first.record, history)
+    parallax = jnp.concatenate([start.parallax_ok[None], parallax])
+    observed_r = jnp.concatenate([first.observed_r[None], observed_r])
+    observed_s = jnp.concatenate([first.observed_s[None], observed_s])
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
     depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
     return RefinedGeometry(T, depth_r, depth_s, parallax[-1], history)
+
+
+@partial(solver_jit, static_argnames=("refinement", "wba", "depth_start"))
+def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backward: DirectionSites, K_r: jax.Array,
+                             K_s: jax.Array, refinement: RefinementConfig, wba: WBAConfig, depth_start: str = "both",
+                             depth_network: DepthNetworkInputs | None = None) -> RefinedGeometry:
+    """WBA, then ``refinement.iterations`` rounds of induced-flow refinement and WBA.
+
+    :func:`first_bundle_adjustment`, then :func:`refinement_rounds`; each can be called,
+    and compiled, on its own (``benchmarks/pipeline_speed.py`` times them so).
+
+    Args:
+      T_init: ``(4, 4)`` initial pose (RANSAC).
+      forward, backward: the reference-to-source and source-to-reference evidence; the
+        extra sites' count ``M`` may be 0.
+      K_r, K_s: ``(3, 3)`` intrinsics.
+      refinement: rounds, referee depth, RBF width and flow mix.
+      wba: the bundle adjustment of every round.
+      depth_start: "both", "triangulated" or "ones" (module docstring).
+      depth_network: the depth network and the two images; needed (and used) when
+        ``refinement.depth`` is "network".
+    """
+    first = first_bundle_adjustment(T_init, forward, backward, K_r, K_s, wba, depth_start)
+    return refinement_rounds(first, forward, backward, K_r, K_s, refinement, wba, depth_network)

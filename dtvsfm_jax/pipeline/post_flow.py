@@ -9,7 +9,8 @@ and the RANSAC inlier flags of the sparse matches (an :class:`~.initial_pose.Ini
    (:mod:`.correspondences`) and the weights ``w = m c`` (zero backwards when
    ``use_backward_flow`` is off);
 2. the sparse matches that are RANSAC inliers as extra WBA sites of both directions,
-   with their weights (zero when ``use_sparse_matches`` is off);
+   with their weights (zero when ``use_sparse_matches`` is off); steps 1 and 2 are
+   :func:`weighted_evidence`;
 3. the WBA from both depth starts and the refinement rounds
    (:func:`.bundle_refinement.bundle_adjust_and_refine`).
 
@@ -77,10 +78,39 @@ def confident_inlier_masks(flow: DenseFlow, T: jax.Array, K_r: jax.Array, K_s: j
     return mask_r, mask_s * float(config.use_backward_flow)
 
 
+class WeightedEvidence(NamedTuple):
+    """Output of :func:`weighted_evidence`: the masks ``m`` of both views ``(H, W)`` and the WBA's evidence.
+
+    ``forward`` / ``backward`` hold each direction's flow, its weights ``w = m c`` and
+    the sparse matches as extra sites (weighted by RANSAC inlier flag).
+    """
+
+    mask_r: jax.Array
+    mask_s: jax.Array
+    forward: DirectionSites
+    backward: DirectionSites
+
+
+def weighted_evidence(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches,
+                      config: PipelineConfig) -> WeightedEvidence:
+    """Steps 1 and 2 of the module docstring: the masks, the weights and the extra sites of both directions."""
+    dtype = flow.flow_r2s.dtype
+    K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
+    mask_r, mask_s = confident_inlier_masks(flow, initial.T.astype(dtype), K_r, K_s, config)
+    weight_r, weight_s = mask_r * flow.confidence_r, mask_s * flow.confidence_s
+    extra_weights = sparse.weights * initial.sparse_inliers * float(config.use_sparse_matches)
+    forward = DirectionSites(flow.flow_r2s, weight_r, ExtraSites(sparse.points_r, sparse.points_s, extra_weights))
+    backward = DirectionSites(flow.flow_s2r, weight_s, ExtraSites(sparse.points_s, sparse.points_r, extra_weights))
+    return WeightedEvidence(mask_r, mask_s, forward, backward)
+
+
 def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K_s: jax.Array,
                         sparse: SparseMatches, config: PipelineConfig,
                         depth_network: DepthNetworkInputs | None = None) -> PoseEstimate:
     """Mask, WBA from both depth starts and refinement from ``initial`` (module docstring).
+
+    :func:`weighted_evidence`, then :func:`.bundle_refinement.bundle_adjust_and_refine`,
+    then the verdict.
 
     Args:
       flow: both flows ``(H, W, 2)`` and confidences ``(H, W)``.
@@ -94,21 +124,17 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
     dtype = flow.flow_r2s.dtype
     K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
     T0 = initial.T.astype(dtype)
-    mask_r, mask_s = confident_inlier_masks(flow, T0, K_r, K_s, config)
-    weight_r, weight_s = mask_r * flow.confidence_r, mask_s * flow.confidence_s
-    extra_weights = sparse.weights * initial.sparse_inliers * float(config.use_sparse_matches)
-    forward = DirectionSites(flow.flow_r2s, weight_r, ExtraSites(sparse.points_r, sparse.points_s, extra_weights))
-    backward = DirectionSites(flow.flow_s2r, weight_s, ExtraSites(sparse.points_s, sparse.points_r, extra_weights))
-    geometry = bundle_adjust_and_refine(T0, forward, backward, K_r, K_s, refinement=config.refinement,
-                                        wba=config.wba, depth_start=config.wba_depth_start,
-                                        depth_network=depth_network)
-    num_weighted = jnp.sum(weight_r > 0) + jnp.sum(weight_s > 0)
+    evidence = weighted_evidence(flow, initial, K_r, K_s, sparse, config)
+    geometry = bundle_adjust_and_refine(T0, evidence.forward, evidence.backward, K_r, K_s,
+                                        refinement=config.refinement, wba=config.wba,
+                                        depth_start=config.wba_depth_start, depth_network=depth_network)
+    num_weighted = jnp.sum(evidence.forward.weight > 0) + jnp.sum(evidence.backward.weight > 0)
     success = (initial.success & (initial.num_correspondences >= config.min_correspondences)
                & (num_weighted >= config.min_correspondences) & jnp.all(jnp.isfinite(geometry.T)))
     return PoseEstimate(
         T=jnp.where(success, geometry.T, jnp.eye(4, dtype=dtype)),
         depth_r=jnp.where(success, geometry.depth_r, 0.0), depth_s=jnp.where(success, geometry.depth_s, 0.0),
-        T_ransac=T0, mask_r=mask_r, mask_s=mask_s, num_correspondences=initial.num_correspondences,
+        T_ransac=T0, mask_r=evidence.mask_r, mask_s=evidence.mask_s, num_correspondences=initial.num_correspondences,
         num_inliers=initial.num_inliers, num_weighted=num_weighted, parallax_ok=geometry.parallax_ok & success,
         ransac_success=initial.success, success=success, history=geometry.history)
 
