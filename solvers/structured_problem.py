@@ -117,7 +117,8 @@ class StructuredProblem:
       linearize_fn: optional replacement of :func:`gauss_newton_system`,
         ``(x, data) -> (ArrowheadSystem, cost)``.
       cost_fn: optional replacement of the cost from the residual functions,
-        ``(x, data) -> f(x)``.
+        ``(x, data) -> f(x)``; differentiable twice (the exact Hessian and the implicit
+        adjoint differentiate it, through :func:`tangent_cost`).
       global_step_fn: optional ``(x, data, damping) -> dp`` (:meth:`global_step`).
       trial_fn: optional ``(x, data, dp, damping, next_damping) -> Trial`` (:meth:`trial`).
     """
@@ -219,12 +220,12 @@ def _reference_cost(problem: StructuredProblem, x: Variables, data: ProblemData)
 
 def tangent_cost(problem: StructuredProblem, x: Variables, data: ProblemData, dp: jax.Array,
                  dd: tuple[jax.Array, ...]) -> jax.Array:
-    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart).
+    """``F(dp, dd) = f(x (+) (dp, dd))`` without the lower clamp (a smooth chart), by :meth:`StructuredProblem.cost`.
 
     ``dp`` ``(P,)``, ``dd`` a tuple of ``(N_g,)``.
     """
     moved = Variables(x.globals.retract(dp), tuple(d + delta for d, delta in zip(x.locals, dd)))
-    return _reference_cost(problem, moved, data)
+    return problem.cost(moved, data)
 
 
 def tangent_gradient(problem: StructuredProblem, x: Variables,
