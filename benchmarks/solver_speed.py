@@ -8,7 +8,7 @@ jitted entry points use them; on the CPU they let XLA vectorise the reductions);
 extra row repeats 640x480 with XLA's default options (``compiler_options: {}``).
 
 Peers, in the same process, on the same objective (same residuals, weights and gauge
-prior) at 160x120:
+prior), at 160x120 unless stated:
 
 * optimistix's Gauss-Newton, Dogleg and Levenberg-Marquardt with a matrix-free linear
   solve (``lineax.Normal(lineax.CG)``, same compiler options; float64 and Jacobi-scaled
@@ -16,7 +16,19 @@ prior) at 160x120:
   (3, 10, 30, 100, 300) until its final cost is within 0.1% of ours
   (``reached_target``) or a time budget runs out: the comparison at equal cost;
 * ``scipy.optimize.least_squares`` (trust-region reflective, ``lsmr``, finite
-  differences with the sparse Jacobian pattern, float64) for 10 evaluations.
+  differences with the sparse Jacobian pattern, float64) for 10 evaluations;
+* jaxls (brentyi/jaxls, :mod:`jaxls_peer`), at 160x120 and 320x240, float32 and float64:
+  its Levenberg-Marquardt (default trust region and early termination) with the depths
+  eliminated by the Schur complement and the reduced 6x6 pose system factored densely
+  (``dense_cholesky``), forward-mode autodiff Jacobians, from our start;
+  ``max_iterations`` climbs a ladder as the optimistix rows do, to our cost at that size.
+  Compiled with our options plus XLA:CPU's YNNPACK fusions off (about ten times faster
+  for jaxls, see :func:`jaxls_compiler_options`), and ours is timed again with the same
+  options beside it: ``ours_speedup`` is the jaxls median over that row's,
+  ``ours_default_speedup`` over our default row's. jaxls' cost is first checked to equal
+  ours on a tiny problem. jaxls is no dependency of the project: install it with
+  ``pip install ../shared/peers/jaxls`` where that snapshot exists; without it the
+  benchmark prints one ``{"solver": "jaxls", "skipped": ...}`` row.
 
 The memory floor: the bandwidth of a streaming kernel on this machine, the bytes any
 solver must move per iteration at 640x480 (:data:`FLOOR_BYTES_PER_SITE`), and ours per
@@ -26,14 +38,18 @@ Last, the backward pass (gradient of a scalar of the solution with respect to fl
 weights, implicit and unrolled adjoints) at 640x480. Backward rows time the whole
 value-and-gradient call; ``backward_only_ms`` subtracts the forward median.
 
-    python benchmarks/solver_speed.py --json PATH [--quick]
+    python benchmarks/solver_speed.py --json PATH [--quick] [--only jaxls]
 
-``--quick`` runs fewer repetitions, a shorter optimistix ladder (3, 10, 30, 100), and skips
-640x480's unrolled backward and the batch of 16. Output: JSON with the command, the
-configuration and a list ``cases`` (keys ``solver``, ``height``, ``width``, ``batch``,
-``iters``, ``direction``, ``adjoint``, ``median_ms``, ``compile_s``, ``final_cost``,
-``peak_rss_mb``, and ``median_cpu_ms``, the process CPU time per call, for the JAX
-solvers), also printed one line per case.
+``--quick`` runs fewer repetitions, a shorter optimistix ladder (3, 10, 30, 100), the jaxls
+rows at 160x120 only with the ladder (10, 30), and skips 640x480's unrolled backward and
+the batch of 16.
+``--only jaxls`` runs ours and the jaxls rows alone (at the jaxls rows' sizes). Output: JSON
+with the command, the configuration and a list ``cases`` (keys ``solver``, ``height``,
+``width``, ``batch``, ``iters``, ``direction``, ``adjoint``, ``median_ms``, ``compile_s``,
+``final_cost``, ``peak_rss_mb``, and ``median_cpu_ms``, the process CPU time per call,
+for the JAX solvers; the jaxls rows add ``dtype``, ``jaxls_config``, ``max_steps``,
+``reached_target``, ``compiler_options``, ``analyze_s`` and the two speedups), also
+printed one line per case.
 """
 
 from __future__ import annotations
@@ -130,21 +146,33 @@ def pair_args(pair):
     return (pair["T_init"], pair["flow_r"], pair["flow_s"], pair["weight_r"], pair["weight_s"], pair["K"])
 
 
-def objective_pieces(pair, dtype):
-    """The WBA residual vector ``y -> sqrt(w) r`` (plus the gauge prior) for generic solvers.
+def objective_data(pair, dtype):
+    """The WBA objective's data: ``(T0, K, sites, weights, sqrt_mu, problem)``.
 
-    ``y = (xi, depth_r, depth_s)`` with pose ``exp(xi) T0``, the unit-translation start.
+    ``T0`` the start ``T_init`` scaled to ``|t| = 1``; ``sites`` and ``weights`` one entry
+    per direction (forward, backward), flat ``(px, py, qx, qy)`` and ``w``; ``sqrt_mu``
+    the gauge prior's strength; ``problem`` the :func:`wba_problem` whose residuals and
+    prior define the objective.
     """
     height, width = pair["flow_r"].shape[:2]
     K = pair["K"].astype(dtype)
     T0 = pair["T_init"].astype(dtype)
     T0 = T0.at[:3, 3].divide(jnp.linalg.norm(T0[:3, 3]))
     grid = pixel_grid(height, width, dtype).reshape(-1, 2)
-    problem = wba_problem(WBAConfig())
     sites = [(grid[:, 0], grid[:, 1], grid[:, 0] + f.reshape(-1, 2)[:, 0].astype(dtype),
               grid[:, 1] + f.reshape(-1, 2)[:, 1].astype(dtype)) for f in (pair["flow_r"], pair["flow_s"])]
     weights = [w.ravel().astype(dtype) for w in (pair["weight_r"], pair["weight_s"])]
     sqrt_mu = gauge_strength(*weights, K, K, WBAConfig())
+    return T0, K, sites, weights, sqrt_mu, wba_problem(WBAConfig())
+
+
+def objective_pieces(pair, dtype):
+    """The WBA residual vector ``y -> sqrt(w) r`` (plus the gauge prior) for generic solvers.
+
+    ``y = (xi, depth_r, depth_s)`` with pose ``exp(xi) T0``, the unit-translation start.
+    """
+    height, width = pair["flow_r"].shape[:2]
+    T0, K, sites, weights, sqrt_mu, problem = objective_data(pair, dtype)
 
     def residuals(y, args=None):
         xi, depth_r, depth_s = y
@@ -270,21 +298,28 @@ def run_optimistix(pair, repeats, solver_name, max_steps):
                 linear_solver="lineax.Normal(lineax.CG(rtol=1e-3, atol=1e-3, max_steps=200))", max_steps=max_steps)
 
 
-def optimistix_to_equal_cost(pair, repeats, target_cost, step_ladder, budget_s):
-    """Each optimistix solver with ``max_steps`` climbing ``step_ladder`` until its cost is within 0.1% of ours.
+def climb_to_cost(run_row, step_ladder, target_cost, budget_s):
+    """Rows of ``run_row(max_steps)`` with ``max_steps`` climbing ``step_ladder`` until the cost is within 0.1% of ours.
 
-    Returns the rows; a solver's last row reached the target unless the ladder or its
-    time budget (``budget_s`` per solver) ran out first (each row says ``reached_target``).
+    The last row reached ``target_cost`` unless the ladder or the time budget
+    (``budget_s``) ran out first (each row says ``reached_target``).
     """
+    rows, start = [], time.perf_counter()
+    for max_steps in step_ladder:
+        row = run_row(max_steps)
+        row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))
+        rows.append(row)
+        if row["reached_target"] or time.perf_counter() - start > budget_s:
+            break
+    return rows
+
+
+def optimistix_to_equal_cost(pair, repeats, target_cost, step_ladder, budget_s):
+    """Each optimistix solver climbing ``step_ladder`` (:func:`climb_to_cost`, ``budget_s`` per solver)."""
     rows = []
     for solver_name in OPTIMISTIX_SOLVERS:
-        start = time.perf_counter()
-        for max_steps in step_ladder:
-            row = run_optimistix(pair, repeats, solver_name, max_steps)
-            row["reached_target"] = bool(row["final_cost"] <= target_cost * (1.0 + 1e-3))
-            rows.append(row)
-            if row["reached_target"] or time.perf_counter() - start > budget_s:
-                break
+        rows += climb_to_cost(lambda max_steps: run_optimistix(pair, repeats, solver_name, max_steps), step_ladder,
+                              target_cost, budget_s)
     return rows
 
 
@@ -315,6 +350,139 @@ def run_scipy(pair, repeats):
                 method="trf+lsmr, jac_sparsity", nfev=int(result.nfev))
 
 
+#: How to install jaxls (from the repository root, where the snapshot of brentyi/jaxls lies beside it).
+JAXLS_INSTALL = "pip install ../shared/peers/jaxls"
+#: The sizes (height, width) of the jaxls rows (``--quick``: the first alone).
+JAXLS_SIZES = ((120, 160), (240, 320))
+#: jaxls' linear solver of the peer rows (with the depths eliminated by the Schur complement).
+JAXLS_LINEAR_SOLVER = "dense_cholesky"
+#: The XLA option that turns XLA:CPU's YNNPACK fusions off (an empty list of fusion types).
+YNN_FUSIONS_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def jaxls_unavailable():
+    """Why the jaxls rows cannot run: ``None`` where jaxls is importable, else the note to print."""
+    try:
+        import jaxls  # noqa: F401
+    except ImportError as error:
+        return f"jaxls is not importable ({error}); install it with {JAXLS_INSTALL}"
+    return None
+
+
+def jaxls_compiler_options():
+    """Ours plus :data:`YNN_FUSIONS_OFF` on the CPU (where this XLA knows that option), for jaxls and ours alike.
+
+    With XLA:CPU's YNNPACK fusions, jaxls' per-cost Jacobians (jaxlie's batched
+    quaternion products, differentiated for every site) take most of its time and the
+    solve is about ten times slower; the jaxls rows therefore run without them, and ours
+    is timed again with the same options beside them.
+    """
+    options = compiler_options()
+    if not options:
+        return options
+    trial = {**options, **YNN_FUSIONS_OFF}
+    try:
+        jax.jit(lambda x: x + 1.0, compiler_options=trial).lower(1.0).compile()
+    except RuntimeError:  # an XLA without that option
+        return options
+    return trial
+
+
+def jaxls_objective_mismatch():
+    """``None`` if jaxls' cost equals ours on a tiny problem (float64), else what differs.
+
+    Compared at the start (``T0``, depths one) and at a point with random depths in
+    ``[1, 3]`` (which a mix-up of the sites' depth ids would change).
+    """
+    import jaxls_peer
+
+    with float64():
+        pair = synthetic_pair(6, 8, seed=1, dtype=jnp.float64)
+        residuals, y0 = objective_pieces(pair, jnp.float64)
+        T0, K, sites, weights, sqrt_mu, problem = objective_data(pair, jnp.float64)
+        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, sqrt_mu, problem)
+        depths = jnp.asarray(np.random.default_rng(0).uniform(1.0, 3.0, (2, y0[1].shape[0])))
+        for label, y in (("start", y0), ("random depths", (y0[0], depths[0], depths[1]))):
+            ours = 0.5 * float(jnp.sum(residuals(y) ** 2))
+            theirs = float(jaxls_peer.cost(analyzed, jaxls_peer.values_at(T0, y[1], y[2])))
+            if not abs(theirs - ours) <= 1e-9 * ours:
+                return f"jaxls cost {theirs!r} != ours {ours!r} at the {label} of an 8x6 problem"
+    return None
+
+
+def run_jaxls(pair, repeats, dtype, max_iterations, options, ours_ms, ours_default_ms):
+    """jaxls' Levenberg-Marquardt on the same objective (:mod:`jaxls_peer`), at most ``max_iterations`` steps.
+
+    From our start (``T0``, depths one), the depths eliminated by the Schur complement
+    and the reduced 6x6 system factored densely (:data:`JAXLS_LINEAR_SOLVER`), in
+    ``dtype``, compiled with ``options``. ``analyze`` (jaxls' host-side sparsity
+    analysis, ``analyze_s``) runs outside the timed call. ``final_cost`` is jaxls'
+    ``1/2 sum r^2`` at its solution. ``ours_speedup`` is its median over ``ours_ms``
+    (ours with the same options), ``ours_default_speedup`` over ``ours_default_ms``.
+    """
+    import jaxls_peer
+
+    height, width = pair["flow_r"].shape[:2]
+    with float64() if dtype == jnp.float64 else contextlib.nullcontext():
+        T0, K, sites, weights, sqrt_mu, problem = objective_data(
+            jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), pair), dtype)
+        start = time.perf_counter()
+        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, sqrt_mu, problem)
+        analyze_s = time.perf_counter() - start
+        n = height * width
+        initial = jaxls_peer.values_at(T0, jnp.ones(n, dtype), jnp.ones(n, dtype))
+        solve = jax.jit(jaxls_peer.solve_fn(JAXLS_LINEAR_SOLVER, max_iterations), compiler_options=options)
+        median_ms, compile_s, (values, iterations), cpu_ms = timed(solve, (analyzed, initial), repeats)
+        final_cost = jaxls_peer.cost(analyzed, values)
+    config = (f"Levenberg-Marquardt (TrustRegionConfig defaults), Schur elimination of the depths, "
+              f"{JAXLS_LINEAR_SOLVER} on the reduced 6x6 pose system, jac_mode={jaxls_peer.JAC_MODE}, "
+              f"TerminationConfig(max_iterations={max_iterations}) with its default early termination")
+    return case("jaxls", height, width, 1, "forward", median_ms, compile_s, final_cost, iters=int(iterations),
+                median_cpu_ms=round(cpu_ms, 3), dtype=jnp.dtype(dtype).name, jaxls_config=config,
+                max_steps=max_iterations, compiler_options=options, analyze_s=round(analyze_s, 3),
+                ours_speedup=round(median_ms / ours_ms, 2), ours_default_speedup=round(median_ms / ours_default_ms, 2))
+
+
+def ours_default_row(cases, height, width):
+    """Our row at that size with the defaults (batch 1, :data:`ITERATIONS`, the library's compiler options)."""
+    return next(row for row in cases if row["solver"] == "ours" and row["direction"] == "forward"
+                and row["batch"] == 1 and row["iters"] == ITERATIONS and row["compiler_options"] == compiler_options()
+                and (row["height"], row["width"]) == (height, width))
+
+
+def jaxls_to_equal_cost(pairs, cases, repeats, quick):
+    """The jaxls rows at the sizes of ``pairs``, and ours with their compiler options.
+
+    Per size: ours compiled with :func:`jaxls_compiler_options` (``repeats``), then
+    jaxls in float32 and float64, each climbing a ladder (:func:`climb_to_cost`; the
+    optimistix ladder, 600 s per ladder; ``quick``: (10, 30), 120 s) to our default
+    row's cost there (``cases`` holds those rows, :func:`ours_default_row`).
+    Where jaxls is not importable, or its objective is not ours
+    (:func:`jaxls_objective_mismatch`), one note row instead.
+    """
+    reason = jaxls_unavailable()
+    if reason is None:
+        import jaxls_peer
+
+        jaxls_peer.quiet()
+        reason = jaxls_objective_mismatch()
+    if reason is not None:
+        note = dict(solver="jaxls", skipped=reason)
+        print(json.dumps(note), flush=True)
+        return [note]
+    options = jaxls_compiler_options()
+    ladder, budget_s = ((10, 30), 120.0) if quick else ((3, 10, 30, 100, 300), 600.0)
+    rows = []
+    for size in pairs:
+        ours = ours_default_row(cases, *size)
+        row, ours_ms = run_ours(pairs[size], 1, repeats, options=options)
+        rows.append(row)
+        for dtype in (jnp.float32, jnp.float64):
+            rows += climb_to_cost(lambda k: run_jaxls(pairs[size], 1 if quick else 2, dtype, k, options, ours_ms,
+                                                      ours["median_ms"]), ladder, ours["final_cost"], budget_s)
+    return rows
+
+
 def run_backward(pair, adjoint, forward_ms, repeats):
     height, width = pair["flow_r"].shape[:2]
     config = WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=ITERATIONS), adjoint=ADJOINTS[adjoint])
@@ -336,8 +504,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="where to write the results")
     parser.add_argument("--quick", action="store_true", help="fewer repetitions and cases (about a minute)")
+    parser.add_argument("--only", choices=("jaxls",),
+                        help="only ours and the jaxls rows, at 160x120 and 320x240 (with --quick: 160x120)")
     args = parser.parse_args(argv)
     repeats = 3 if args.quick else 10
+    jaxls_sizes = JAXLS_SIZES[:1] if args.quick else JAXLS_SIZES
+    if args.only == "jaxls":
+        pairs = {size: synthetic_pair(*size) for size in jaxls_sizes}
+        cases = [run_ours(pair, 1, repeats)[0] for pair in pairs.values()]
+        return write_report(args, cases + jaxls_to_equal_cost(pairs, cases, repeats, args.quick))
     cases = []
     pairs = {size: synthetic_pair(*size) for size in ((120, 160), (240, 320), (480, 640))}
     forward_ms = {}
@@ -354,9 +529,14 @@ def main(argv=None):
     cases += optimistix_to_equal_cost(pairs[(120, 160)], 1 if args.quick else 2, ours_small_cost, ladder,
                                       budget_s=120.0 if args.quick else 1200.0)
     cases.append(run_scipy(pairs[(120, 160)], repeats))
+    cases += jaxls_to_equal_cost({size: pairs[size] for size in jaxls_sizes}, cases, repeats, args.quick)
     for adjoint in (("implicit",) if args.quick else ("implicit", "unrolled")):
         cases.append(run_backward(pairs[(480, 640)], adjoint, forward_ms[(480, 640)], repeats))
-    report = dict(command=" ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]), quick=args.quick,
+    return write_report(args, cases)
+
+
+def write_report(args, cases):
+    report = dict(command=" ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]), quick=args.quick, only=args.only,
                   config=dict(iterations=ITERATIONS, dtype="float32", wba=repr(WBAConfig())),
                   device=str(jax.devices()[0]), cases=cases)
     with open(args.json, "w") as handle:
