@@ -27,7 +27,7 @@ and a ``jit`` that applies them).
 
 from solvers.adjoints import AbstractAdjoint, Hessian, Implicit, Unrolled
 from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, local_floor, newton_step,
-                               solve_arrowhead, solve_reduced)
+                               reduced_matrix, solve_arrowhead, solve_reduced)
 from solvers.least_squares import solve
 from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, LoopMode, Solution
 from solvers.manifold import Manifold
@@ -59,6 +59,7 @@ __all__ = [
     "global_damping",
     "local_floor",
     "newton_step",
+    "reduced_matrix",
     "solve",
     "solve_arrowhead",
     "solve_reduced",

@@ -106,6 +106,18 @@ def _schur_complement(system: ArrowheadSystem, x_p: jax.Array,
     return S, b
 
 
+def reduced_matrix(system: ArrowheadSystem) -> jax.Array:
+    """``S = H_pp - sum_i H_pd[:, i] H_pd[:, i]^T / H_dd[i]`` ``(P, P)``: the Schur complement of the local block.
+
+    Of the undamped system (after :func:`damp` with ``lambda = 0``, which adds only the
+    floor ``floor_d`` to ``H_dd``) it is the information matrix of the globals with the
+    locals marginalised out (where the objective is a negative log-likelihood).
+    """
+    P = system.H_pp.shape[0]
+    S, _ = _schur_complement(system, jnp.zeros(P, system.H_pp.dtype), tuple(jnp.zeros_like(h) for h in system.H_dd))
+    return S
+
+
 def solve_reduced(S: jax.Array, b: jax.Array) -> jax.Array:
     """``dp`` ``(P,)`` with ``S dp = b`` (``S`` ``(P, P)``), solved after diagonal scaling (module docstring)."""
     rho = _relative_floor(S.dtype)

@@ -51,6 +51,13 @@ def test_run_writes_every_output_without_nan(pair_files, tmp_path, capsys):
     assert summary["scale_convention"] == "unit_translation" and not summary["failed"]
     T = np.asarray(summary["T_0to1"])
     assert abs(np.linalg.norm(T[:3, 3]) - 1) < 1e-5
+    covariance = np.asarray(summary["pose_covariance"])
+    assert covariance.shape == (6, 6) and len(summary["pose_covariance_tangent"]) == 6
+    np.testing.assert_allclose(covariance, covariance.T, rtol=1e-6, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(covariance) > 0) and summary["flags"]["covariance_ok"]
+    rotation_std = np.rad2deg(np.sqrt(np.trace(covariance[3:, 3:])))
+    assert summary["rotation_std_deg"] == pytest.approx(rotation_std, rel=1e-5)
+    assert 0.0 < summary["translation_direction_std_deg"] < 90.0 and summary["residual_std_px"] > 0
     for name in ("depth_r.npy", "depth_s.npy", "depth_r.png", "depth_s.png", "confidence_r.png", "confidence_s.png",
                  "flow_r2s.png", "mask_r.png", "points_r.ply"):
         assert (out / name).exists(), name

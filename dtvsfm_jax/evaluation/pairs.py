@@ -21,7 +21,9 @@ two-view depth is known only up to the scale of ``t``), averaged over the pairs
 ``map@5``, ``map@10``, ``map@20``, ``n_pairs``, ``n_failed``, ``per_pair`` and, with ground-truth
 depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estimated
 ``T_0to1`` (4x4), ``rotation_error_deg``, ``translation_error_deg``, ``pose_error_deg``,
-``time_ms``, ``failed``, ``failure_reason`` and, with ground-truth depth, ``depth``.
+``time_ms``, ``failed``, ``failure_reason``, the estimator's predicted ``rotation_std_deg`` and
+``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`; null where it gives
+none) and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -57,12 +59,15 @@ class PairOutcome:
     failed: bool
     failure_reason: str | None
     depth: DepthErrors | None = None
+    rotation_std_deg: float | None = None
+    translation_direction_std_deg: float | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
                  "rotation_error_deg": self.rotation_error, "translation_error_deg": self.translation_error,
                  "pose_error_deg": self.pose_error, "time_ms": self.time_ms, "failed": self.failed,
-                 "failure_reason": self.failure_reason}
+                 "failure_reason": self.failure_reason, "rotation_std_deg": self.rotation_std_deg,
+                 "translation_direction_std_deg": self.translation_direction_std_deg}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -121,7 +126,8 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
     return PairOutcome(name0=sample.name0, name1=sample.name1, T_0to1=np.asarray(estimate.T_0to1, np.float64),
                        rotation_error=rotation, translation_error=translation, pose_error=pose,
                        time_ms=timed.time_ms, failed=bool(estimate.failed), failure_reason=estimate.failure_reason,
-                       depth=depth)
+                       depth=depth, rotation_std_deg=getattr(estimate, "rotation_std_deg", None),
+                       translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],

@@ -5,7 +5,9 @@ the attributes of :class:`TwoViewEstimate`: the pipeline's ``TwoViewSfM(config).
 (its :class:`~dtvsfm_jax.pipeline.TwoViewResult`) and the classical peer of
 :mod:`dtvsfm_jax.evaluation.sift_baseline` both are. ``T_0to1`` maps reference-camera
 points to source-camera points with ``||t|| = 1``; the depth maps are in the unit of
-``t`` (0 = unknown), or None for an estimator that gives no dense depth.
+``t`` (0 = unknown), or None for an estimator that gives no dense depth. Optional
+attributes, read where present (None otherwise): the predicted ``rotation_std_deg`` and
+``translation_direction_std_deg`` of the pipeline's pose covariance.
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ from dtvsfm_jax.geometry import bilinear_sample, pixel_grid, triangulate_depth
 from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
-from dtvsfm_jax.wba import WBAConfig, solve_wba
+from dtvsfm_jax.wba import PoseUncertainty, WBAConfig, solve_wba
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -73,6 +73,7 @@ class RefinedGeometry(NamedTuple):
     depth_r: jnp.ndarray  # (H, W), unit of t (||t|| = 1); 0 where no round observed the pixel
     depth_s: jnp.ndarray
     parallax_ok: jnp.ndarray
+    uncertainty: PoseUncertainty  # of the last round's solution
     history: RefinementHistory
 
 
@@ -165,14 +166,17 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s)
-        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
+        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, solution.uncertainty,
+                                                                  observed)
 
-    (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(
+    (T, site_depth_r, site_depth_s), (history, parallax, uncertainty, (observed_r, observed_s)) = jax.lax.scan(
         one_round, (first.T, first.depth_r, first.depth_s), None, length=refinement.iterations)
-    history = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), record0, history)
-    parallax = jnp.concatenate([first.parallax_ok[None], parallax])
+    prepend_first = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
+    history = jax.tree_util.tree_map(prepend_first, record0, history)
+    parallax = prepend_first(first.parallax_ok, parallax)
+    uncertainty = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1], first.uncertainty, uncertainty)
     observed_r = jnp.concatenate([observed0[0][None], observed_r])
     observed_s = jnp.concatenate([observed0[1][None], observed_s])
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
     depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
-    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], history)
+    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], uncertainty, history)

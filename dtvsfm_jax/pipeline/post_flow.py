@@ -36,6 +36,7 @@ from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers
 from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatches, jax_initial_pose
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
+from dtvsfm_jax.wba import PoseUncertainty
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -48,7 +49,8 @@ class PoseEstimate(NamedTuple):
     ``mask_s`` the confident-inlier masks; ``num_correspondences`` the usable entries of
     the RANSAC sample, ``num_inliers`` the RANSAC's inliers among them, ``num_weighted``
     the pixels with a positive WBA weight; ``ransac_success`` the initial pose's own
-    verdict; ``history`` one entry per bundle adjustment.
+    verdict; ``uncertainty`` the pose covariance of the last bundle adjustment
+    (:mod:`dtvsfm_jax.wba.covariance`); ``history`` one entry per bundle adjustment.
     """
 
     T: jax.Array
@@ -63,6 +65,7 @@ class PoseEstimate(NamedTuple):
     parallax_ok: jax.Array
     ransac_success: jax.Array
     success: jax.Array
+    uncertainty: PoseUncertainty
     history: RefinementHistory
 
 
@@ -110,7 +113,8 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
         depth_r=jnp.where(success, geometry.depth_r, 0.0), depth_s=jnp.where(success, geometry.depth_s, 0.0),
         T_ransac=T0, mask_r=mask_r, mask_s=mask_s, num_correspondences=initial.num_correspondences,
         num_inliers=initial.num_inliers, num_weighted=num_weighted, parallax_ok=geometry.parallax_ok & success,
-        ransac_success=initial.success, success=success, history=geometry.history)
+        ransac_success=initial.success, success=success,
+        uncertainty=geometry.uncertainty._replace(ok=geometry.uncertainty.ok & success), history=geometry.history)
 
 
 #: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage).

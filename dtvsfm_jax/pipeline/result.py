@@ -4,6 +4,11 @@ Scale convention: two-view geometry is known up to one scale. The result uses
 ``||t|| = 1`` (``scale_convention = "unit_translation"``): the translation of ``T_0to1``
 has unit length and both depth maps are in that same unit, so that
 ``induced_flow(T_0to1, K_r, K_s, depth_r)`` reproduces the correspondences.
+
+Uncertainty: the covariance of the last bundle adjustment's globals and its standard
+deviations (:mod:`dtvsfm_jax.wba.covariance`: ``sigma^2 S^{-1}`` of the undamped reduced
+system, the rotation and translation-direction standard deviations in degrees); None
+where the pair failed or the covariance is not defined (``flags["covariance_ok"]``).
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import numpy as np
 from solvers import Status
 
 SCALE_CONVENTION = "unit_translation"
+#: The tangent coordinates of ``pose_covariance``, in order (:mod:`solvers.pose_and_extras`).
+POSE_TANGENT = ("v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +58,11 @@ class TwoViewResult:
         ``depth_source``.
       failed: True when no pose could be estimated; ``failure_reason`` says why, and the
         pose is then the identity and the depth maps are zero.
+      pose_covariance: ``(P, P)`` covariance of the tangent :data:`POSE_TANGENT` at
+        ``T_0to1`` (radians for ``w``, the unit of ``t`` for ``v``), or None.
+      rotation_std_deg, translation_direction_std_deg: its standard deviations of the
+        rotation and of the translation direction (degrees), or None.
+      residual_std_px: ``sigma``, the residual standard deviation at weight one (pixels), or None.
     """
 
     T_0to1: np.ndarray
@@ -69,6 +81,10 @@ class TwoViewResult:
     failed: bool = False
     failure_reason: str | None = None
     scale_convention: str = SCALE_CONVENTION
+    pose_covariance: np.ndarray | None = None
+    rotation_std_deg: float | None = None
+    translation_direction_std_deg: float | None = None
+    residual_std_px: float | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -91,6 +107,11 @@ class TwoViewResult:
             "flags": self.flags,
             "timings_ms": self.timings_ms,
             "history": [record.to_json() for record in self.history],
+            "rotation_std_deg": self.rotation_std_deg,
+            "translation_direction_std_deg": self.translation_direction_std_deg,
+            "residual_std_px": self.residual_std_px,
+            "pose_covariance": None if self.pose_covariance is None else self.pose_covariance.tolist(),
+            "pose_covariance_tangent": list(POSE_TANGENT),
         }
 
 
@@ -109,7 +130,7 @@ def build_result(flow, flags: dict, timings_ms: dict, estimate=None, failure_rea
     if estimate is not None:
         flags = {**flags, "num_inliers": int(estimate.num_inliers),
                  "wba_status": Status(int(estimate.history.status[-1])).name.lower(),
-                 "parallax_ok": bool(estimate.parallax_ok)}
+                 "parallax_ok": bool(estimate.parallax_ok), "covariance_ok": bool(estimate.uncertainty.ok)}
     if failure_reason is not None:
         zeros = np.zeros(flow.shape, np.float32)
         return TwoViewResult(
@@ -120,9 +141,16 @@ def build_result(flow, flags: dict, timings_ms: dict, estimate=None, failure_rea
     history = tuple(IterationRecord(k, np.asarray(estimate.history.T[k], np.float64), float(estimate.history.cost[k]),
                                     Status(int(estimate.history.status[k])).name.lower())
                     for k in range(len(estimate.history.cost)))
+    uncertainty = estimate.uncertainty
+    defined = bool(uncertainty.ok)
+    value = lambda a: float(a) if defined else None  # noqa: E731
     return TwoViewResult(
         T_0to1=np.asarray(estimate.T, np.float64), depth_r=np.asarray(estimate.depth_r),
         depth_s=np.asarray(estimate.depth_s), confidence_r=flow.confidence_r, confidence_s=flow.confidence_s,
         mask_r=np.asarray(estimate.mask_r), mask_s=np.asarray(estimate.mask_s), flow_r2s=flow.flow_r2s,
         flow_s2r=flow.flow_s2r, T_ransac=np.asarray(estimate.T_ransac, np.float64), history=history,
-        timings_ms=timings_ms, flags=flags)
+        timings_ms=timings_ms, flags=flags,
+        pose_covariance=np.asarray(uncertainty.covariance, np.float64) if defined else None,
+        rotation_std_deg=value(uncertainty.rotation_std_deg),
+        translation_direction_std_deg=value(uncertainty.translation_direction_std_deg),
+        residual_std_px=value(np.sqrt(uncertainty.residual_variance)))

@@ -4,10 +4,12 @@
   problem on :mod:`solvers` and :func:`solve_wba` / :func:`solve_wba_dense`;
 * :mod:`.closed_form`: the same Gauss-Newton blocks in closed form, structure of arrays
   (the fast path; the tests compare it with the autodiff reference);
-* :mod:`.config`: :class:`WBAConfig` and the WBA's solver settings :data:`WBA_SOLVER`.
+* :mod:`.config`: :class:`WBAConfig` and the WBA's solver settings :data:`WBA_SOLVER`;
+* :mod:`.covariance`: the pose covariance at the solution (:class:`PoseUncertainty`).
 """
 
 from dtvsfm_jax.wba.bundle_adjustment import WBAResult, gauge_strength, solve_wba, solve_wba_dense, wba_problem
 from dtvsfm_jax.wba.config import WBA_SOLVER, WBAConfig
+from dtvsfm_jax.wba.covariance import PoseUncertainty
 
-__all__ = ["WBA_SOLVER", "WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]
+__all__ = ["WBA_SOLVER", "PoseUncertainty", "WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]

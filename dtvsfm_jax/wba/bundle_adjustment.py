@@ -52,8 +52,9 @@ from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_poin
 from dtvsfm_jax.wba.closed_form import (Direction, direction_blocks, direction_cost, direction_depth_step,
                                         direction_max_H_dd, direction_reduced, translational_parallax)
 from dtvsfm_jax.wba.config import WBAConfig
-from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Variables, global_damping,
-                     local_floor, solve, solve_reduced)
+from dtvsfm_jax.wba.covariance import PoseUncertainty, pose_uncertainty
+from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Variables,
+                     gauss_newton_system, global_damping, local_floor, reduced_matrix, solve, solve_reduced)
 from solvers.lie import se3_inverse
 
 
@@ -63,7 +64,8 @@ class WBAResult(NamedTuple):
     ``T`` (4, 4) with ``|t| = 1`` and depths in the same unit; ``cost`` and
     ``cost_history`` (solver.max_iterations + 1,) of the objective in the solver's scale;
     ``status`` an ``int32`` :class:`solvers.Status` code; ``parallax_ok`` False where the translation
-    (hence depth and its scale) is not observable.
+    (hence depth and its scale) is not observable; ``uncertainty`` the covariance of the
+    pose at the solution and its standard deviations (:mod:`dtvsfm_jax.wba.covariance`).
     """
 
     T: jnp.ndarray
@@ -74,6 +76,7 @@ class WBAResult(NamedTuple):
     iterations: jnp.ndarray
     status: jnp.ndarray
     parallax_ok: jnp.ndarray
+    uncertainty: PoseUncertainty
 
 
 def _site_residual(pose, depth, site, shared, min_depth):
@@ -149,6 +152,46 @@ def _closed_form_linearize(x: Variables, data: ProblemData, min_depth):
         H_dd.append(blocks.H_dd)
         g_d.append(blocks.g_d)
     return ArrowheadSystem(H_pp, tuple(H_pd), tuple(H_dd), g_p, tuple(g_d)), total
+
+
+def _observed_sites(x: Variables, data: ProblemData, min_depth):
+    """``n``: the sites with a positive weight whose point lies in front of the destination camera."""
+    count = jnp.zeros((), jnp.int32)
+    for pose, depth, sites, weights, (K_a, _) in zip((x.globals.pose, se3_inverse(x.globals.pose)), x.locals,
+                                                      data.sites, data.weights, data.shared):
+        z = transform_points(pose, backproject(K_a, jnp.stack(sites[:2], axis=-1), depth))[:, 2]
+        count = count + jnp.sum((weights > 0) & (z > min_depth))
+    return count
+
+
+def _reduced_information(problem: StructuredProblem, x: Variables, data: ProblemData, config: WBAConfig):
+    """The undamped reduced Gauss-Newton matrix ``S`` ``(P, P)`` at ``x``, priors included.
+
+    The depths are eliminated exactly: the floor on ``H_dd`` is the dtype's smallest normal
+    number (it keeps zero-weight sites defined), not the solver's relative floor, which
+    would treat the sites of little parallax as if their depths were known and so
+    overstate the information (by 40% on the rotation of a 192x144 synthetic pair in
+    float32).
+    """
+    zero = jnp.zeros((), x.dtype)
+    floor_d = jnp.asarray(jnp.finfo(x.dtype).tiny, x.dtype)
+    if config.jacobian == "autodiff":
+        system, _ = gauss_newton_system(problem, x, data)
+        return reduced_matrix(system._replace(H_dd=tuple(h + floor_d for h in system.H_dd)))
+    J_prior = _gauge_jacobian(x, data)
+    S = jnp.outer(J_prior, J_prior)
+    for direction in _directions(x, data, config.min_depth):
+        S = S + direction_reduced(direction, zero, floor_d).S
+    return S
+
+
+def solution_uncertainty(problem: StructuredProblem, x: Variables, data: ProblemData, cost,
+                         config: WBAConfig) -> PoseUncertainty:
+    """:func:`dtvsfm_jax.wba.covariance.pose_uncertainty` at the solution ``x`` with objective ``cost``."""
+    x, data, cost = jax.lax.stop_gradient((x, data, cost))
+    r_prior = problem.prior_fn(x.globals, data.prior)
+    return pose_uncertainty(_reduced_information(problem, x, data, config), cost - 0.5 * jnp.sum(r_prior * r_prior),
+                            _observed_sites(x, data, config.min_depth), x.globals.pose)
 
 
 def gauge_strength(weights_r, weights_s, K_r, K_s, config: WBAConfig):
@@ -260,7 +303,8 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     data = ProblemData(sites=(sites_r[0], sites_s[0]), weights=(sites_r[1], sites_s[1]),
                        shared=((K_r, K_s), (K_s, K_r)), prior=gauge_strength(sites_r[1], sites_s[1], K_r, K_s, config))
     x0 = Variables(PoseAndExtras(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
-    solution = solve(wba_problem(config), x0, data, config.solver, config.adjoint)
+    problem = wba_problem(config)
+    solution = solve(problem, x0, data, config.solver, config.adjoint)
     no_data = solution.status == Status.NO_DATA
     T, depths = _with_unit_translation(solution.x.globals.pose, solution.x.locals)
     # without data, the start itself (rescaling it again would move it by an ulp)
@@ -268,8 +312,9 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     forward = Direction(T=jax.lax.stop_gradient(T), K_a=K_r, K_b=K_s, sites=sites_r[0], weights=sites_r[1],
                         depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
+    uncertainty = solution_uncertainty(problem, solution.x, data, solution.cost, config)
     return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations, solution.status,
-                     parallax)
+                     parallax, uncertainty)
 
 
 def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, depth_r_init=None,
