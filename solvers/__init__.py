@@ -26,7 +26,7 @@ and a ``jit`` that applies them).
 """
 
 from solvers.adjoints import AbstractAdjoint, Hessian, Implicit, Unrolled
-from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, newton_step,
+from solvers.arrowhead import (ArrowheadSystem, damp, damp_local, global_damping, newton_step, schur_complement,
                                solve_arrowhead, solve_reduced)
 from solvers.least_squares import solve
 from solvers.levenberg_marquardt import LevenbergMarquardt, LMState, LoopMode, Solution
@@ -59,6 +59,7 @@ __all__ = [
     "gauss_newton_system",
     "global_damping",
     "newton_step",
+    "schur_complement",
     "solve",
     "solve_arrowhead",
     "solve_reduced",

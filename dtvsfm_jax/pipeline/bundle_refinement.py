@@ -39,7 +39,7 @@ from dtvsfm_jax.geometry import bilinear_sample, pixel_grid, triangulate_depth
 from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
-from dtvsfm_jax.wba import WBAConfig, WBAResult, solve_wba
+from dtvsfm_jax.wba import PoseUncertainty, WBAConfig, WBAResult, solve_wba
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -75,6 +75,7 @@ class RefinedGeometry(NamedTuple):
     depth_r: jnp.ndarray  # (H, W), unit of t (||t|| = 1); 0 where no round observed the pixel
     depth_s: jnp.ndarray
     parallax_ok: jnp.ndarray
+    uncertainty: PoseUncertainty  # of the last round's solution
     history: RefinementHistory
 
 
@@ -203,18 +204,21 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = _solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s, K_r, K_s,
                                                   wba, n_dense)
-        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, observed)
+        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, solution.uncertainty,
+                                                                  observed)
 
     start = first.solution
-    (T, site_depth_r, site_depth_s), (history, parallax, (observed_r, observed_s)) = jax.lax.scan(
+    (T, site_depth_r, site_depth_s), (history, parallax, uncertainty, (observed_r, observed_s)) = jax.lax.scan(
         one_round, (start.T, start.depth_r, start.depth_s), None, length=refinement.iterations)
-    history = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first.record, history)
-    parallax = jnp.concatenate([start.parallax_ok[None], parallax])
+    prepend_first = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
+    history = jax.tree_util.tree_map(prepend_first, first.record, history)
+    parallax = prepend_first(start.parallax_ok, parallax)
+    uncertainty = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1], start.uncertainty, uncertainty)
     observed_r = jnp.concatenate([first.observed_r[None], observed_r])
     observed_s = jnp.concatenate([first.observed_s[None], observed_s])
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
     depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
-    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], history)
+    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], uncertainty, history)
 
 
 @partial(solver_jit, static_argnames=("refinement", "wba", "depth_start"))
