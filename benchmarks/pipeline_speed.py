@@ -29,10 +29,12 @@ the JAX stages each compiled alone with :func:`solvers.compilation.jit` and bloc
 
 In the pipeline ``mask``, ``wba`` and ``refinement`` run as one compiled program
 (:func:`~dtvsfm_jax.pipeline.post_flow.refine_initial_pose`), so ``total_ms`` times the
-pipeline's own ``TwoViewSfM.run`` on the same pairs, to compare with the sum of the
-stages; its own stage timings are in ``totals`` (``pipeline_timings_ms``), and
-``split_vs_pipeline_max_deg`` is the largest pose difference between the stage-by-stage
-path and the end-to-end call.
+pipeline's own ``TwoViewSfM.run`` on the same pairs (median over all pairs). A pair whose
+RANSAC fails stops after it, in both paths; ``totals`` compares the sum of the stage
+medians with the end-to-end median over the pairs that ran every stage
+(``complete_pairs...``), holds the pipeline's own stage timings
+(``pipeline_timings_ms``), and ``split_vs_pipeline_max_deg``, the largest pose
+difference between the stage-by-stage path and the end-to-end call.
 
 Timing: for each backend the first pair is run once untimed (compilation), then every
 pair is timed; ``median_ms`` is the median over the pairs, ``compile_ms`` the untimed
@@ -199,7 +201,7 @@ def run_backend(backend: str, pairs: list[Pair], depth_model, log) -> dict:
     for index, pair in enumerate(pairs):
         timed.append(time_pair(pipeline, depth_model, pair))
         log(f"{backend}: pair {index + 1}/{len(pairs)} total {timed[-1]['total_ms']:.0f} ms")
-    return {"warmup": warmup, "pairs": timed}
+    return {"warmup": warmup, "pairs": timed, "names": [pair.name for pair in pairs]}
 
 
 def _median(values) -> float | None:
@@ -220,19 +222,23 @@ def summarise(backend: str, runs: dict) -> tuple[list[dict], dict]:
                        "compile_ms": _difference(warmup["stages_ms"].get(name), pairs[0]["stages_ms"].get(name)),
                        "n_pairs": len(times), "times_ms": times, "in_default_pipeline": name in DEFAULT_PIPELINE_STAGES,
                        "paper_ms": PAPER_MS.get(name)})
-    medians = {s["name"]: s["median_ms"] for s in stages}
+    complete = [p for p in pairs if all(name in p["stages_ms"] for name in DEFAULT_PIPELINE_STAGES)]
     timing_names = sorted({k for p in pairs for k in p["pipeline_timings_ms"]})
     differences = [p["split_vs_pipeline_deg"] for p in pairs if p["split_vs_pipeline_deg"] is not None]
     totals = {
         "median_ms": _median([p["total_ms"] for p in pairs]),
         "compile_ms": warmup["total_ms"] - pairs[0]["total_ms"],
-        "sum_of_stage_medians_ms": (sum(medians[n] for n in DEFAULT_PIPELINE_STAGES)
-                                    if all(medians[n] is not None for n in DEFAULT_PIPELINE_STAGES) else None),
+        "complete_pairs": len(complete),
+        "complete_pairs_median_ms": _median([p["total_ms"] for p in complete]),
+        "complete_pairs_sum_of_stage_medians_ms": (
+            sum(_median([p["stages_ms"][name] for p in complete]) for name in DEFAULT_PIPELINE_STAGES)
+            if complete else None),
         "pipeline_timings_ms": {name: _median([p["pipeline_timings_ms"][name] for p in pairs
                                                if name in p["pipeline_timings_ms"]]) for name in timing_names},
         "times_ms": [p["total_ms"] for p in pairs],
         "failed_pairs": sum(p["failed"] for p in pairs),
         "split_vs_pipeline_max_deg": max(differences) if differences else None,
+        "per_pair": [{"name": name, **record} for name, record in zip(runs["names"], pairs)],
     }
     return stages, totals
 
@@ -280,9 +286,11 @@ def table(stages: list[dict], totals: dict) -> str:
         cells = [f"{_cell(by_key[name, b]['median_ms'])} | {_cell(by_key[name, b]['compile_ms'])}" for b in totals]
         label = name if name in DEFAULT_PIPELINE_STAGES else f"{name} (not in the default pipeline)"
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_cell(PAPER_MS.get(name))} |")
-    lines.append("| sum of the default stages | " + " | ".join(
-        f"{_cell(t['sum_of_stage_medians_ms'])} | -" for t in totals.values()) + " | |")
-    lines.append("| TwoViewSfM.run end to end | " + " | ".join(
+    lines.append("| sum of the default stages, pairs with every stage | " + " | ".join(
+        f"{_cell(t['complete_pairs_sum_of_stage_medians_ms'])} | -" for t in totals.values()) + " | |")
+    lines.append("| TwoViewSfM.run end to end, pairs with every stage | " + " | ".join(
+        f"{_cell(t['complete_pairs_median_ms'])} | -" for t in totals.values()) + " | |")
+    lines.append("| TwoViewSfM.run end to end, all pairs | " + " | ".join(
         f"{_cell(t['median_ms'])} | {_cell(t['compile_ms'])}" for t in totals.values()) + " | |")
     return "\n".join(lines)
 
