@@ -1,6 +1,17 @@
 """Shared fixtures: float64 switched on for one test and restored afterwards; the command line's
 persistent compilation cache off for every test (the tests that call ``dtvsfm`` in-process must
-neither write into the user's cache folder nor change JAX's global configuration)."""
+neither write into the user's cache folder nor change JAX's global configuration); JAX's
+in-memory caches emptied when the process holds too many memory mappings.
+
+Why the last: XLA:CPU maps the code of every compiled kernel into a memory region of its
+own, and a jitted solver with its gradient holds a few thousand. The whole suite in one
+process compiles far more than the kernel's ``vm.max_map_count`` (65530 by default) allows;
+past it ``mmap`` fails inside LLVM and the process dies of a segmentation fault in the
+middle of a compilation. Dropping the compiled executables (``jax.clear_caches``) unmaps them.
+"""
+
+import gc
+from pathlib import Path
 
 import jax
 import pytest
@@ -14,6 +25,31 @@ def no_compile_cache():
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv(DISABLE_ENV, "1")
         yield
+
+
+#: Empty JAX's caches after a test once the process holds more memory mappings than this, a
+#: quarter of the default ``vm.max_map_count``; one solver test with its gradients adds 2000 to 3000.
+MAPPING_BUDGET = 16384
+_MAPS = Path("/proc/self/maps")
+
+
+def _mapping_count() -> int | None:
+    """Memory mappings of this process (Linux), None where ``/proc`` has no maps file."""
+    try:
+        with _MAPS.open() as maps:
+            return sum(1 for _ in maps)
+    except OSError:
+        return None
+
+
+@pytest.fixture(autouse=True)
+def bounded_compiled_code():
+    """After the test: ``jax.clear_caches()`` when over :data:`MAPPING_BUDGET` mappings (always, without ``/proc``)."""
+    yield
+    count = _mapping_count()
+    if count is None or count > MAPPING_BUDGET:
+        jax.clear_caches()
+        gc.collect()
 
 
 @pytest.fixture
