@@ -20,6 +20,9 @@ the estimate ``u``) are compared with the predicted ``Cov_w`` and ``Cov_dir``:
 * ``rotation_error_below_2_std``: the fraction with ``|e_R| <= 2 rotation_std_deg``, and
   ``expected_rotation_error_below_2_std`` the same fraction under the predicted Gaussians
   (Monte Carlo per pair): their agreement is the calibration of the reported number.
+* ``converged``: the same figures over the pairs whose solve met the tolerance test
+  (``Status.CONVERGED``). The covariance describes the curvature at a minimum; a solve that
+  ran out of iterations short of one is further off than its covariance says.
 * ``spearman_rotation`` / ``spearman_translation``: Spearman's rank correlation of the
   predicted standard deviation with the true error over the pairs.
 
@@ -52,7 +55,7 @@ from dtvsfm_jax.geometry import pixel_grid, triangulate_depth
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, solve_wba_dense
-from solvers import LoopMode
+from solvers import LoopMode, Status
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_exp, se3_inverse, so3_log
 
@@ -119,6 +122,26 @@ def _spearman(predicted, errors):
     return None if not np.isfinite(rho) else float(rho)
 
 
+def _calibration(rows: list[dict]) -> dict:
+    """The calibration figures of the module docstring over ``rows`` (None where empty)."""
+    fraction = lambda values: float(np.mean(values)) if values else None  # noqa: E731
+    return {
+        "rotation_within_2sigma": fraction([r["rotation_mahalanobis_sq"] <= stats.chi2.ppf(TWO_SIGMA, 3) for r in rows]),
+        "translation_direction_within_2sigma": fraction(
+            [r["translation_mahalanobis_sq"] <= stats.chi2.ppf(TWO_SIGMA, 2) for r in rows]),
+        "rotation_error_below_2_std": fraction([r["rotation_error_deg"] <= 2 * r["rotation_std_deg"] for r in rows]),
+        "expected_rotation_error_below_2_std": fraction([r["expected_rotation_below_2_std"] for r in rows]),
+        "translation_error_below_2_std": fraction(
+            [r["translation_direction_error_deg"] <= 2 * r["translation_direction_std_deg"] for r in rows]),
+        "mean_rotation_mahalanobis_sq": fraction([r["rotation_mahalanobis_sq"] for r in rows]),
+        "median_rotation_mahalanobis_sq": float(np.median([r["rotation_mahalanobis_sq"] for r in rows])) if rows else None,
+        "median_residual_std_px": float(np.median([r["residual_std_px"] for r in rows])) if rows else None,
+        "spearman_rotation": _spearman([r["rotation_std_deg"] for r in rows], [r["rotation_error_deg"] for r in rows]),
+        "spearman_translation": _spearman([r["translation_direction_std_deg"] for r in rows],
+                                          [r["translation_direction_error_deg"] for r in rows]),
+    }
+
+
 def run_synthetic(count: int, size: tuple[int, int], noise_px: float) -> dict:
     rng = np.random.default_rng(0)
     rows, times = [], []
@@ -149,21 +172,11 @@ def run_synthetic(count: int, size: tuple[int, int], noise_px: float) -> dict:
               f"e_t {rows[-1]['translation_direction_error_deg']:.4f} deg "
               f"(std {rows[-1]['translation_direction_std_deg']:.4f})", file=sys.stderr)
     ok = [row for row in rows if row["ok"]]
-    fraction = lambda values: float(np.mean(values)) if values else None  # noqa: E731
+    converged = [row for row in ok if row["status"] == Status.CONVERGED]
     return {
         "n_pairs": count, "n_ok": len(ok), "size": list(size), "noise_px": noise_px,
-        "rotation_within_2sigma": fraction([r["rotation_mahalanobis_sq"] <= stats.chi2.ppf(TWO_SIGMA, 3) for r in ok]),
-        "translation_direction_within_2sigma": fraction(
-            [r["translation_mahalanobis_sq"] <= stats.chi2.ppf(TWO_SIGMA, 2) for r in ok]),
-        "rotation_error_below_2_std": fraction([r["rotation_error_deg"] <= 2 * r["rotation_std_deg"] for r in ok]),
-        "expected_rotation_error_below_2_std": fraction([r["expected_rotation_below_2_std"] for r in ok]),
-        "translation_error_below_2_std": fraction(
-            [r["translation_direction_error_deg"] <= 2 * r["translation_direction_std_deg"] for r in ok]),
-        "mean_rotation_mahalanobis_sq": fraction([r["rotation_mahalanobis_sq"] for r in ok]),
-        "median_residual_std_px": float(np.median([r["residual_std_px"] for r in ok])),
-        "spearman_rotation": _spearman([r["rotation_std_deg"] for r in ok], [r["rotation_error_deg"] for r in ok]),
-        "spearman_translation": _spearman([r["translation_direction_std_deg"] for r in ok],
-                                          [r["translation_direction_error_deg"] for r in ok]),
+        **_calibration(ok),
+        "converged": {"n_pairs": len(converged), **_calibration(converged)},
         "median_solve_ms_after_compile": float(np.median(times[1:])) if len(times) > 1 else None,
         "per_pair": rows,
     }
