@@ -9,9 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+import pytest
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
-from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba, solve_wba_dense, wba_problem
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, WBAPrior, solve_wba, solve_wba_dense, wba_prior, wba_problem
+from dtvsfm_jax.wba.calibration import CALIBRATIONS, initial_log_focals
 from solvers import (LoopMode, PoseAndExtras, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
                      newton_step)
 from solvers.compilation import jit as solver_jit
@@ -27,23 +29,28 @@ def smooth_depth(height, width, seed, dtype):
     return jnp.asarray(depth, dtype)
 
 
-def scene(height=24, width=32, translation=(0.5, -0.15, 0.08), noise=0.0, seed=0, dtype=jnp.float64):
-    """Ground truth pose and depths, their induced flows (plus noise), weights, K, a start pose."""
+def scene(height=24, width=32, translation=(0.5, -0.15, 0.08), noise=0.0, seed=0, dtype=jnp.float64,
+          rotation=(0.04, -0.06, 0.02), focal_ratio=1.0):
+    """Ground truth pose and depths, their induced flows (plus noise), weights, K, a start pose.
+
+    ``K`` belongs to the reference view; the source view's ``K_s`` has ``focal_ratio`` times its focal length.
+    """
     rng = np.random.default_rng(seed + 100)
     K = jnp.asarray([[0.9 * width, 0, width / 2 - 0.5], [0, 0.9 * width, height / 2 - 0.5], [0, 0, 1]], dtype)
-    T = se3_exp(jnp.asarray([*translation, 0.04, -0.06, 0.02], dtype))
+    K_s = K.at[0, 0].multiply(focal_ratio).at[1, 1].multiply(focal_ratio)
+    T = se3_exp(jnp.asarray([*translation, *rotation], dtype))
     if np.linalg.norm(translation) > 0:
         T = T.at[:3, 3].divide(jnp.linalg.norm(T[:3, 3]))
     depth_r, depth_s = smooth_depth(height, width, seed, dtype), smooth_depth(height, width, seed + 1, dtype)
-    flow_r, _ = induced_flow(T, K, K, depth_r)
-    flow_s, _ = induced_flow(se3_inverse(T), K, K, depth_s)
+    flow_r, _ = induced_flow(T, K, K_s, depth_r)
+    flow_s, _ = induced_flow(se3_inverse(T), K_s, K, depth_s)
     flow_r = flow_r + noise * jnp.asarray(rng.normal(size=flow_r.shape), dtype)
     flow_s = flow_s + noise * jnp.asarray(rng.normal(size=flow_s.shape), dtype)
     weight_r = jnp.asarray(rng.uniform(0.3, 1.0, (height, width)), dtype)
     weight_s = jnp.asarray(rng.uniform(0.3, 1.0, (height, width)), dtype)
     T_init = se3_exp(jnp.asarray([0.05, 0.04, -0.03, 0.01, 0.015, -0.01], dtype)) @ T
     return dict(T=T, depth_r=depth_r, depth_s=depth_s, flow_r=flow_r, flow_s=flow_s, weight_r=weight_r,
-                weight_s=weight_s, K=K, T_init=T_init)
+                weight_s=weight_s, K=K, K_s=K_s, T_init=T_init)
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -85,16 +92,25 @@ def test_noise_free_recovery(x64):
     assert float(result.cost) < 1e-12 * float(result.cost_history[0])
 
 
-def linear_problem(s, T, depth_r, depth_s, jacobian):
-    """The WBA problem, variables and data at a given point (the internals of solve_wba)."""
-    grid = pixel_grid(*s["flow_r"].shape[:2], s["K"].dtype).reshape(-1, 2)
+def linear_problem(s, T, depth_r, depth_s, jacobian, calibration="known", K_s=None):
+    """The WBA problem, variables and data at a given point (the internals of solve_wba).
+
+    With unknown focal lengths the point's focal lengths are 1.1 times those of ``s["K"]``
+    and ``K_s`` (default ``s["K"]``), the focal prior's centre 0.9 times.
+    """
+    dtype = s["K"].dtype
+    K_r, K_s = s["K"], s["K"] if K_s is None else K_s
+    config = WBAConfig(jacobian=jacobian, calibration=calibration)
+    grid = pixel_grid(*s["flow_r"].shape[:2], dtype).reshape(-1, 2)
     sites = lambda flow: (grid[:, 0], grid[:, 1], grid[:, 0] + flow.reshape(-1, 2)[:, 0],  # noqa: E731
                           grid[:, 1] + flow.reshape(-1, 2)[:, 1])
-    data = ProblemData(sites=(sites(s["flow_r"]), sites(s["flow_s"])),
-                       weights=(s["weight_r"].ravel(), s["weight_s"].ravel()), shared=((s["K"], s["K"]),) * 2,
-                       prior=jnp.asarray(30.0, s["K"].dtype))
-    x = Variables(PoseAndExtras(T, jnp.zeros((0,), T.dtype)), (depth_r.ravel(), depth_s.ravel()))
-    return wba_problem(WBAConfig(jacobian=jacobian)), x, data
+    weights = (s["weight_r"].ravel(), s["weight_s"].ravel())
+    log_focals = initial_log_focals(K_r, K_s, calibration)
+    prior = WBAPrior(jnp.asarray(30.0, dtype), jnp.asarray(3.0, dtype), log_focals + np.log(0.9))
+    data = ProblemData(sites=(sites(s["flow_r"]), sites(s["flow_s"])), weights=weights, shared=((K_r, K_s), (K_s, K_r)),
+                       prior=prior)
+    x = Variables(PoseAndExtras(T, log_focals + np.log(1.1)), (depth_r.ravel(), depth_s.ravel()))
+    return wba_problem(config), x, data
 
 
 def dense_matrix(system):
@@ -103,11 +119,14 @@ def dense_matrix(system):
     return H, jnp.concatenate([system.g_p, *system.g_d])
 
 
-def test_closed_form_equals_autodiff_and_schur_equals_dense(x64):
+@pytest.mark.parametrize("calibration", CALIBRATIONS)
+def test_closed_form_equals_autodiff_and_schur_equals_dense(x64, calibration):
     s = scene(noise=0.5)
     point = (s["T_init"], 0.8 * s["depth_r"] + 0.5, 1.1 * s["depth_s"])
-    closed, x, data = linear_problem(s, *point, "closed_form")
-    autodiff, _, _ = linear_problem(s, *point, "autodiff")
+    K_s = s["K"].at[0, 0].multiply(1.2).at[1, 1].multiply(1.15).at[0, 1].set(0.3)  # another camera, skewed
+    closed, x, data = linear_problem(s, *point, "closed_form", calibration, K_s)
+    autodiff, _, _ = linear_problem(s, *point, "autodiff", calibration, K_s)
+    P = x.globals.tangent_dim
     ref, ref_cost = jax.jit(lambda x, d: gauss_newton_system(autodiff, x, d))(x, data)
     fast, fast_cost = jax.jit(lambda x, d: gauss_newton_system(closed, x, d))(x, data)
     for a, b in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref)):
@@ -123,11 +142,11 @@ def test_closed_form_equals_autodiff_and_schur_equals_dense(x64):
         dp, dd = jax.jit(newton_step)(ref, damping)
         np.testing.assert_allclose(jnp.concatenate([dp, *dd]), dense_step, rtol=1e-7, atol=1e-9 * scale)
         dp = global_step(x, data, damping)
-        np.testing.assert_allclose(dp, dense_step[:6], rtol=1e-7, atol=1e-9 * scale)
+        np.testing.assert_allclose(dp, dense_step[:P], rtol=1e-7, atol=1e-9 * scale)
         # the trial moves the depths by the dense step's dd (clamped) and matches the reference trial
         fast, reference = (trial(x, data, dp, damping, 0.5 * damping)
                            for trial in (closed_trial, reference_trial))
-        moved = jnp.maximum(jnp.concatenate(x.locals) + dense_step[6:], WBAConfig().min_depth)
+        moved = jnp.maximum(jnp.concatenate(x.locals) + dense_step[P:], WBAConfig().min_depth)
         np.testing.assert_allclose(jnp.concatenate(fast.x.locals), moved, rtol=1e-9, atol=1e-9 * scale)
         for a, b in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(reference)):
             np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
@@ -138,7 +157,7 @@ def test_converged_solution_equals_optimistix(x64):
     ours = run(s, CONVERGE)
     assert int(ours.status) == Status.CONVERGED
     problem, _, data = linear_problem(s, ours.T, ours.depth_r, ours.depth_s, "autodiff")
-    data = data._replace(prior=gauge_strength(s["weight_r"], s["weight_s"], s["K"], s["K"], CONVERGE))
+    data = data._replace(prior=wba_prior(s["weight_r"], s["weight_s"], s["K"], s["K"], CONVERGE))
     T0 = s["T_init"].at[:3, 3].divide(jnp.linalg.norm(s["T_init"][:3, 3]))
 
     def residuals(y, args):

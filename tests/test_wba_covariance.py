@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from test_wba import CONVERGE, SMALL, dense_matrix, linear_problem, run, scene
-from dtvsfm_jax.wba import WBAConfig, gauge_strength, solve_wba_dense
+from dtvsfm_jax.wba import solve_wba_dense, wba_prior
 from solvers import Status, gauss_newton_system
 from solvers.lie import so3_log
 
@@ -17,7 +17,7 @@ def test_covariance_is_the_marginal_of_the_dense_gauss_newton_system(x64):
     result = run(s, CONVERGE)
     assert int(result.status) == Status.CONVERGED and bool(result.uncertainty.ok)
     problem, x, data = linear_problem(s, result.T, result.depth_r, result.depth_s, "autodiff")
-    data = data._replace(prior=gauge_strength(s["weight_r"], s["weight_s"], s["K"], s["K"], CONVERGE))
+    data = data._replace(prior=wba_prior(s["weight_r"], s["weight_s"], s["K"], s["K"], CONVERGE))
     system, _ = gauss_newton_system(problem, x, data)
     H, _ = dense_matrix(system)
     # every site is observed: n = 2 * 12 * 16 sites, n - P + 1 degrees of freedom

@@ -5,11 +5,14 @@
 * :mod:`.closed_form`: the same Gauss-Newton blocks in closed form, structure of arrays
   (the fast path; the tests compare it with the autodiff reference);
 * :mod:`.config`: :class:`WBAConfig` and the WBA's solver settings :data:`WBA_SOLVER`;
-* :mod:`.covariance`: the pose covariance at the solution (:class:`PoseUncertainty`).
+* :mod:`.covariance`: the pose covariance at the solution (:class:`PoseUncertainty`);
+* :mod:`.calibration`: unknown focal lengths as globals (the modes, ``K(f)``, the prior).
 """
 
-from dtvsfm_jax.wba.bundle_adjustment import WBAResult, gauge_strength, solve_wba, solve_wba_dense, wba_problem
+from dtvsfm_jax.wba.bundle_adjustment import (WBAPrior, WBAResult, gauge_strength, solve_wba, solve_wba_dense, wba_prior,
+                                              wba_problem)
 from dtvsfm_jax.wba.config import WBA_SOLVER, WBAConfig
 from dtvsfm_jax.wba.covariance import PoseUncertainty
 
-__all__ = ["WBA_SOLVER", "PoseUncertainty", "WBAConfig", "WBAResult", "gauge_strength", "solve_wba", "solve_wba_dense", "wba_problem"]
+__all__ = ["WBA_SOLVER", "PoseUncertainty", "WBAConfig", "WBAPrior", "WBAResult", "gauge_strength", "solve_wba",
+           "solve_wba_dense", "wba_prior", "wba_problem"]

@@ -9,14 +9,22 @@ per reference site ``Z_r(p)`` and one per source site ``Z_s(p)``. For a referenc
 
     1/2 sum_r w |q - p_ind(T, Z_r)|^2 + 1/2 sum_s w |q - p_ind(T^{-1}, Z_s)|^2
       + 1/2 mu ((|t|^2 - 1) / 2)^2                                    (gauge prior)
+      + 1/2 mu_f sum_k (log f_k - log f_prior,k)^2                     (focal prior, unknown K only)
 
 Pose updates are ``T <- exp(v, w) T`` (:mod:`solvers.lie` order), depth updates additive
 and clamped below at ``min_depth``.
 
+Calibration (``WBAConfig.calibration``, :mod:`dtvsfm_jax.wba.calibration`): with
+``"known"`` the globals are the pose; with ``"shared_focal"`` or ``"two_focals"`` they are
+the pose and the log focal length(s), ``K_r`` and ``K_s`` are then the start (principal
+point, aspect ratio and skew kept), and the weak focal prior keeps them defined on
+near-degenerate pairs (``WBAResult.focal_observed`` says where the prior, not the data,
+decided a focal length).
+
 Gauge. ``(t, Z) -> (s t, s Z)`` leaves both data terms unchanged. The initial
 translation is scaled to ``|t| = 1`` and the prior above, zero on ``|t| = 1``, adds
 curvature ``mu`` along exactly that direction (``J_prior = sqrt(mu) (t, 0)`` for the
-left update), so the reduced 6x6 system and the implicit adjoint's Hessian are
+left update), so the reduced system and the implicit adjoint's Hessian are
 non-singular, and the minimiser keeps ``|t| = 1`` (any point of a gauge orbit can be
 rescaled onto the sphere without changing the data terms). ``mu = gauge_weight * sum(w)
 * f^2`` with ``f`` the mean focal length, a constant (no gradient) of the data's scale.
@@ -50,7 +58,8 @@ import jax.numpy as jnp
 
 from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_points
 from dtvsfm_jax.wba.closed_form import (Direction, ReducedShare, direction_blocks, direction_cost, direction_reduced,
-                                        direction_trial, translational_parallax)
+                                        direction_terms, direction_trial, translational_parallax)
+from dtvsfm_jax.wba.calibration import PRIOR_DOMINATES, focal_columns, initial_log_focals, intrinsics
 from dtvsfm_jax.wba.config import WBAConfig
 from dtvsfm_jax.wba.covariance import PoseUncertainty, pose_uncertainty
 from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Trial, Variables, damp,
@@ -65,7 +74,10 @@ class WBAResult(NamedTuple):
     ``cost_history`` (solver.max_iterations + 1,) of the objective in the solver's scale;
     ``status`` an ``int32`` :class:`solvers.Status` code; ``parallax_ok`` False where the translation
     (hence depth and its scale) is not observable; ``uncertainty`` the covariance of the
-    pose at the solution and its standard deviations (:mod:`dtvsfm_jax.wba.covariance`).
+    globals at the solution and its standard deviations (:mod:`dtvsfm_jax.wba.covariance`);
+    ``K_r``, ``K_s`` the intrinsics at the solution (the given ones where K is known);
+    ``focal_observed`` ``(k,)`` False for a focal length the prior rather than the data
+    decided (or without a covariance).
     """
 
     T: jnp.ndarray
@@ -77,58 +89,85 @@ class WBAResult(NamedTuple):
     status: jnp.ndarray
     parallax_ok: jnp.ndarray
     uncertainty: PoseUncertainty
+    K_r: jnp.ndarray
+    K_s: jnp.ndarray
+    focal_observed: jnp.ndarray
 
 
-def _site_residual(pose, depth, site, shared, min_depth):
+class WBAPrior(NamedTuple):
+    """The priors' data (``ProblemData.prior``): the gauge's ``sqrt(mu)``; the focal prior's ``sqrt(mu_f)`` and
+    ``log f_prior`` ``(k,)``."""
+
+    sqrt_mu: jnp.ndarray
+    sqrt_mu_focal: jnp.ndarray
+    log_focal: jnp.ndarray
+
+
+def _site_residual(pose, depth, site, K_a, K_b, min_depth):
     """``q - pi_b(T_ab Z K_a^{-1} [p; 1])``, zero for points behind camera b.
 
     ``site = (px, py, qx, qy)``: pixel and flow target, scalars.
     """
     pixel, target = jnp.stack(site[:2]), jnp.stack(site[2:])
-    K_a, K_b = shared
     projected, in_front = project(K_b, transform_points(pose, backproject(K_a, pixel, depth)), min_depth)
     return jnp.where(in_front, target - projected, jnp.zeros_like(target))
 
 
-def _forward_residual(globals_, depth, site, shared, min_depth):
-    return _site_residual(globals_.pose, depth, site, shared, min_depth)
+def _direction_intrinsics(globals_: PoseAndExtras, shared, backward: bool, calibration: str):
+    """``(K_a, K_b)`` of a direction at ``globals_``; its shared data are the given ``(K_a, K_b)``."""
+    K_a, K_b = shared
+    if backward:
+        K_r, K_s = intrinsics(globals_.extra, K_b, K_a, calibration)
+        return K_s, K_r
+    return intrinsics(globals_.extra, K_a, K_b, calibration)
 
 
-def _backward_residual(globals_, depth, site, shared, min_depth):
-    return _site_residual(se3_inverse(globals_.pose), depth, site, shared, min_depth)
+def _residual(globals_, depth, site, shared, backward: bool, config: WBAConfig):
+    """The residual of one site of the forward (reference sites) or backward (source sites) direction."""
+    pose = se3_inverse(globals_.pose) if backward else globals_.pose
+    K_a, K_b = _direction_intrinsics(globals_, shared, backward, config.calibration)
+    return _site_residual(pose, depth, site, K_a, K_b, config.min_depth)
 
 
-def _gauge_residual(globals_, sqrt_mu):
-    """``sqrt(mu) (|t|^2 - 1) / 2`` (the prior data is ``sqrt(mu)``)."""
+def _prior_residual(globals_: PoseAndExtras, prior: WBAPrior):
+    """``(sqrt(mu) (|t|^2 - 1) / 2, sqrt(mu_f) (e - log f_prior))`` ``(1 + k,)``."""
     t = globals_.pose[:3, 3]
-    return (sqrt_mu * 0.5 * (jnp.sum(t * t) - 1.0))[None]
+    gauge = prior.sqrt_mu * 0.5 * (jnp.sum(t * t) - 1.0)
+    return jnp.concatenate([gauge[None], prior.sqrt_mu_focal * (globals_.extra - prior.log_focal)])
 
 
-def _directions(x: Variables, data: ProblemData, min_depth):
+def _prior_jacobian(globals_: PoseAndExtras, prior: WBAPrior):
+    """``J_prior`` ``(1 + k, P)``: ``sqrt(mu) (t, 0, 0)`` for the left update, ``sqrt(mu_f)`` on each focal."""
+    t = globals_.pose[:3, 3]
+    k = globals_.extra.shape[0]
+    gauge = prior.sqrt_mu * jnp.concatenate([t, jnp.zeros(3 + k, t.dtype)])
+    focal = prior.sqrt_mu_focal * jnp.concatenate([jnp.zeros((k, 6), t.dtype), jnp.eye(k, dtype=t.dtype)], axis=1)
+    return jnp.concatenate([gauge[None], focal])
+
+
+def _directions(x: Variables, data: ProblemData, config: WBAConfig):
     """The forward (reference sites) and backward (source sites) :class:`Direction` at ``x``."""
-    return [Direction(x.globals.pose, K_a, K_b, sites, w, d, backward, min_depth)
-            for backward, d, sites, w, (K_a, K_b) in zip((False, True), x.locals, data.sites, data.weights,
-                                                          data.shared)]
+    directions = []
+    for backward, d, sites, w, shared in zip((False, True), x.locals, data.sites, data.weights, data.shared):
+        K_a, K_b = _direction_intrinsics(x.globals, shared, backward, config.calibration)
+        directions.append(Direction(x.globals.pose, K_a, K_b, sites, w, d, backward, config.min_depth,
+                                    focal_columns(config.calibration, backward)))
+    return directions
 
 
-def _closed_form_cost(x: Variables, data: ProblemData, min_depth):
-    total = _gauge_residual(x.globals, data.prior)[0] ** 2 * 0.5
-    for direction in _directions(x, data, min_depth):
+def _closed_form_cost(x: Variables, data: ProblemData, config: WBAConfig):
+    r_prior = _prior_residual(x.globals, data.prior)
+    total = 0.5 * jnp.sum(r_prior * r_prior)
+    for direction in _directions(x, data, config):
         total = total + direction_cost(direction)
     return total
 
 
-def _gauge_jacobian(pose_and_extras: PoseAndExtras, data: ProblemData):
-    """``J_prior = sqrt(mu) (t, 0)`` for the left update (module docstring)."""
-    t = pose_and_extras.pose[:3, 3]
-    return data.prior * jnp.concatenate([t, jnp.zeros_like(t)])
-
-
-def _prior_share(pose_and_extras: PoseAndExtras, data: ProblemData) -> ReducedShare:
-    """The gauge prior's ``(J^T J, -J^T r, diag(J^T J))`` (it has no local block)."""
-    J_prior = _gauge_jacobian(pose_and_extras, data)
-    r_prior = _gauge_residual(pose_and_extras, data.prior)[0]
-    return ReducedShare(jnp.outer(J_prior, J_prior), -J_prior * r_prior, J_prior * J_prior)
+def _prior_share(globals_: PoseAndExtras, data: ProblemData) -> ReducedShare:
+    """The priors' ``(J^T J, -J^T r, diag(J^T J))`` (they have no local block)."""
+    J_prior = _prior_jacobian(globals_, data.prior)
+    r_prior = _prior_residual(globals_, data.prior)
+    return ReducedShare(J_prior.T @ J_prior, -J_prior.T @ r_prior, jnp.sum(J_prior * J_prior, axis=0))
 
 
 def _solve_shares(shares, damping):
@@ -137,31 +176,32 @@ def _solve_shares(shares, damping):
     return solve_reduced(S + jnp.diag(global_damping(diag_pp, damping)), b)
 
 
-def _closed_form_global_step(x: Variables, data: ProblemData, damping, min_depth):
+def _closed_form_global_step(x: Variables, data: ProblemData, damping, config: WBAConfig):
     """``dp`` of the damped Schur-reduced step, one fused pass per direction."""
-    shares = [direction_reduced(direction, damping) for direction in _directions(x, data, min_depth)]
+    shares = [direction_reduced(direction, damping) for direction in _directions(x, data, config)]
     return _solve_shares([_prior_share(x.globals, data)] + shares, damping)
 
 
-def _closed_form_trial(x: Variables, data: ProblemData, dp, damping, next_damping, min_depth) -> Trial:
+def _closed_form_trial(x: Variables, data: ProblemData, dp, damping, next_damping, config: WBAConfig) -> Trial:
     """:meth:`solvers.StructuredProblem.trial`, one fused pass per direction (:func:`direction_trial`)."""
     moved_globals = x.globals.retract(dp)
-    trials = [direction_trial(direction, dp, moved_globals.pose, damping, next_damping)
-              for direction in _directions(x, data, min_depth)]
-    prior = _gauge_residual(moved_globals, data.prior)[0]
+    moved = _directions(Variables(moved_globals, x.locals), data, config)
+    trials = [direction_trial(direction, dp, (trial.T, trial.K_a, trial.K_b), damping, next_damping)
+              for direction, trial in zip(_directions(x, data, config), moved)]
+    prior = _prior_residual(moved_globals, data.prior)
     shares = [_prior_share(moved_globals, data)] + [trial.share for trial in trials]
     return Trial(x=Variables(moved_globals, tuple(trial.depth for trial in trials)),
-                 cost=0.5 * prior * prior + sum(trial.cost for trial in trials),
+                 cost=0.5 * jnp.sum(prior * prior) + sum(trial.cost for trial in trials),
                  local_step=jnp.max(jnp.stack([trial.local_step for trial in trials])),
                  next_step=_solve_shares(shares, next_damping))
 
 
-def _closed_form_linearize(x: Variables, data: ProblemData, min_depth):
-    J_prior = _gauge_jacobian(x.globals, data)
-    r_prior = _gauge_residual(x.globals, data.prior)[0]
-    H_pp, g_p, total = jnp.outer(J_prior, J_prior), J_prior * r_prior, 0.5 * r_prior**2
+def _closed_form_linearize(x: Variables, data: ProblemData, config: WBAConfig):
+    J_prior = _prior_jacobian(x.globals, data.prior)
+    r_prior = _prior_residual(x.globals, data.prior)
+    H_pp, g_p, total = J_prior.T @ J_prior, J_prior.T @ r_prior, 0.5 * jnp.sum(r_prior * r_prior)
     H_pd, H_dd, g_d = [], [], []
-    for direction in _directions(x, data, min_depth):
+    for direction in _directions(x, data, config):
         blocks = direction_blocks(direction)
         H_pp, g_p, total = H_pp + blocks.H_pp, g_p + blocks.g_p, total + blocks.cost
         H_pd.append(blocks.H_pd)
@@ -170,13 +210,11 @@ def _closed_form_linearize(x: Variables, data: ProblemData, min_depth):
     return ArrowheadSystem(H_pp, tuple(H_pd), tuple(H_dd), g_p, tuple(g_d)), total
 
 
-def _observed_sites(x: Variables, data: ProblemData, min_depth):
+def _observed_sites(x: Variables, data: ProblemData, config: WBAConfig):
     """``n``: the sites with a positive weight whose point lies in front of the destination camera."""
     count = jnp.zeros((), jnp.int32)
-    for pose, depth, sites, weights, (K_a, _) in zip((x.globals.pose, se3_inverse(x.globals.pose)), x.locals,
-                                                      data.sites, data.weights, data.shared):
-        z = transform_points(pose, backproject(K_a, jnp.stack(sites[:2], axis=-1), depth))[:, 2]
-        count = count + jnp.sum((weights > 0) & (z > min_depth))
+    for direction in _directions(x, data, config):
+        count = count + jnp.sum(direction_terms(direction).w > 0)
     return count
 
 
@@ -196,7 +234,7 @@ def _reduced_information(problem: StructuredProblem, x: Variables, data: Problem
         S, _ = schur_complement(system, jnp.zeros_like(system.g_p), tuple(jnp.zeros_like(g) for g in system.g_d))
         return S
     shares = [_prior_share(x.globals, data)] + [direction_reduced(direction, zero)
-                                                for direction in _directions(x, data, config.min_depth)]
+                                                for direction in _directions(x, data, config)]
     return sum(share.S for share in shares)
 
 
@@ -206,7 +244,15 @@ def solution_uncertainty(problem: StructuredProblem, x: Variables, data: Problem
     x, data, cost = jax.lax.stop_gradient((x, data, cost))
     r_prior = problem.prior_fn(x.globals, data.prior)
     return pose_uncertainty(_reduced_information(problem, x, data, config), cost - 0.5 * jnp.sum(r_prior * r_prior),
-                            _observed_sites(x, data, config.min_depth), x.globals.pose)
+                            _observed_sites(x, data, config), x.globals.pose)
+
+
+def _focal_observed(uncertainty: PoseUncertainty, prior: WBAPrior):
+    """Per focal: the prior's share ``mu_f [S^{-1}]_kk`` of its marginal information is at most :data:`PRIOR_DOMINATES`."""
+    variance = jnp.diagonal(uncertainty.covariance)[6:]
+    sigma_sq = jnp.where(uncertainty.ok, uncertainty.residual_variance, 1.0)
+    share = prior.sqrt_mu_focal**2 * variance / jnp.where(sigma_sq > 0, sigma_sq, 1.0)
+    return uncertainty.ok & (share <= PRIOR_DOMINATES)
 
 
 def gauge_strength(weights_r, weights_s, K_r, K_s, config: WBAConfig):
@@ -215,21 +261,34 @@ def gauge_strength(weights_r, weights_s, K_r, K_s, config: WBAConfig):
     return jax.lax.stop_gradient(jnp.sqrt(config.gauge_weight * (jnp.sum(weights_r) + jnp.sum(weights_s))) * focal)
 
 
+def focal_prior_strength(weights_r, weights_s, config: WBAConfig):
+    """``sqrt(mu_f) = sqrt(focal_prior_weight * sum(w))`` (no gradient; :mod:`dtvsfm_jax.wba.calibration`)."""
+    return jax.lax.stop_gradient(jnp.sqrt(config.focal_prior_weight * (jnp.sum(weights_r) + jnp.sum(weights_s))))
+
+
+def wba_prior(weights_r, weights_s, K_r, K_s, config: WBAConfig, focal_prior=None) -> WBAPrior:
+    """The priors' data of :func:`solve_wba` (``focal_prior`` ``(k,)`` pixels; default the start's focal lengths)."""
+    log_focal_start = jax.lax.stop_gradient(initial_log_focals(K_r, K_s, config.calibration))
+    log_focal_prior = (log_focal_start if focal_prior is None else
+                       jnp.log(jnp.broadcast_to(jnp.asarray(focal_prior, K_r.dtype), log_focal_start.shape)))
+    return WBAPrior(gauge_strength(weights_r, weights_s, K_r, K_s, config),
+                    focal_prior_strength(weights_r, weights_s, config), log_focal_prior)
+
+
 def wba_problem(config: WBAConfig) -> StructuredProblem:
     """The two-direction WBA as a :class:`StructuredProblem` (groups: reference, source)."""
-    md = config.min_depth
-    residual_fns = (lambda g, d, s, c: _forward_residual(g, d, s, c, md),
-                    lambda g, d, s, c: _backward_residual(g, d, s, c, md))
+    residual_fns = (lambda g, d, s, c: _residual(g, d, s, c, False, config),
+                    lambda g, d, s, c: _residual(g, d, s, c, True, config))
     closed = config.jacobian == "closed_form"
     return StructuredProblem(
         residual_fns=residual_fns,
-        prior_fn=_gauge_residual,
-        local_lower_bound=md,
-        linearize_fn=(lambda x, data: _closed_form_linearize(x, data, md)) if closed else None,
-        cost_fn=(lambda x, data: _closed_form_cost(x, data, md)) if closed else None,
-        global_step_fn=(lambda x, data, damping: _closed_form_global_step(x, data, damping, md)) if closed else None,
-        trial_fn=(lambda x, data, dp, damping, next_damping: _closed_form_trial(x, data, dp, damping, next_damping, md))
-        if closed else None,
+        prior_fn=_prior_residual,
+        local_lower_bound=config.min_depth,
+        linearize_fn=(lambda x, data: _closed_form_linearize(x, data, config)) if closed else None,
+        cost_fn=(lambda x, data: _closed_form_cost(x, data, config)) if closed else None,
+        global_step_fn=(lambda x, data, damping: _closed_form_global_step(x, data, damping, config)) if closed else None,
+        trial_fn=(lambda x, data, dp, damping, next_damping: _closed_form_trial(x, data, dp, damping, next_damping,
+                                                                                config)) if closed else None,
     )
 
 
@@ -281,7 +340,7 @@ def _parallax_ok(direction: Direction, min_parallax_px):
 
 
 def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weights_s, K_r, K_s,
-              depth_r_init=None, depth_s_init=None, config: WBAConfig = WBAConfig()) -> WBAResult:
+              depth_r_init=None, depth_s_init=None, focal_prior=None, config: WBAConfig = WBAConfig()) -> WBAResult:
     """Two-view weighted bundle adjustment on flat site arrays.
 
     Args:
@@ -291,23 +350,28 @@ def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weigh
         ``(N_r, 2)`` flow targets ``p + Y_{r->s}(p)`` in the source image, ``(N_r,)``
         weights. Sparse matches enter as extra sites with their own weights.
       pixels_s, targets_s, weights_s: the same for source sites ``(N_s, ...)``.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics; where ``config.calibration`` makes a focal length
+        unknown, its start (and the principal point, aspect ratio and skew, which stay).
       depth_r_init, depth_s_init: ``(N_r,)`` / ``(N_s,)`` initial depths (default ones).
+      focal_prior: ``(k,)`` focal lengths (pixels) at the centre of the focal prior
+        (:mod:`dtvsfm_jax.wba.calibration`; shared: one, two focals: ``(f_r, f_s)``);
+        default the start's. Unused where K is known.
       config: :class:`WBAConfig`.
 
     The dtype is that of ``T_init`` (float32 by default; float64 supported). jit-able,
-    vmap-able, differentiable with respect to targets, weights and ``T_init`` (the
-    latter only with ``adjoint=Unrolled()``; the implicit adjoint gives it zero).
+    vmap-able, differentiable with respect to targets, weights, intrinsics, the focal
+    prior and ``T_init`` (the latter and the start's focal lengths only with
+    ``adjoint=Unrolled()``; the implicit adjoint gives them zero).
     """
     dtype = _float_dtype(T_init)
     columns = lambda pixels, targets: tuple(jnp.asarray(a, dtype) for a in  # noqa: E731
                                             (pixels[:, 0], pixels[:, 1], targets[:, 0], targets[:, 1]))
     return _solve_sites(T_init, columns(pixels_r, targets_r), weights_r, columns(pixels_s, targets_s), weights_s,
-                        K_r, K_s, depth_r_init, depth_s_init, config)
+                        K_r, K_s, depth_r_init, depth_s_init, focal_prior, config)
 
 
 def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, depth_r_init, depth_s_init,
-                 config: WBAConfig) -> WBAResult:
+                 focal_prior, config: WBAConfig) -> WBAResult:
     """:func:`solve_wba` on sites given as flat ``(px, py, qx, qy)`` columns."""
     dtype = _float_dtype(T_init)
     cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
@@ -317,25 +381,28 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     depth_r0 = _clean_depth(depth_r_init, sites_r[1].shape[0], dtype, config.min_depth)
     depth_s0 = _clean_depth(depth_s_init, sites_s[1].shape[0], dtype, config.min_depth)
     T0, _ = _with_unit_translation(T_init, ())
+    prior = wba_prior(sites_r[1], sites_s[1], K_r, K_s, config, focal_prior)
     data = ProblemData(sites=(sites_r[0], sites_s[0]), weights=(sites_r[1], sites_s[1]),
-                       shared=((K_r, K_s), (K_s, K_r)), prior=gauge_strength(sites_r[1], sites_s[1], K_r, K_s, config))
-    x0 = Variables(PoseAndExtras(T0, jnp.zeros((0,), dtype)), (depth_r0, depth_s0))
+                       shared=((K_r, K_s), (K_s, K_r)), prior=prior)
+    x0 = Variables(PoseAndExtras(T0, initial_log_focals(K_r, K_s, config.calibration)), (depth_r0, depth_s0))
     problem = wba_problem(config)
     solution = solve(problem, x0, data, config.solver, config.adjoint)
     no_data = solution.status == Status.NO_DATA
     T, depths = _with_unit_translation(solution.x.globals.pose, solution.x.locals)
     # without data, the start itself (rescaling it again would move it by an ulp)
     T, (depth_r, depth_s) = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), (T0, x0.locals), (T, depths))
-    forward = Direction(T=jax.lax.stop_gradient(T), K_a=K_r, K_b=K_s, sites=sites_r[0], weights=sites_r[1],
+    K_r_hat, K_s_hat = intrinsics(solution.x.globals.extra, K_r, K_s, config.calibration)
+    forward = Direction(T=jax.lax.stop_gradient(T), K_a=jax.lax.stop_gradient(K_r_hat),
+                        K_b=jax.lax.stop_gradient(K_s_hat), sites=sites_r[0], weights=sites_r[1],
                         depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
     uncertainty = solution_uncertainty(problem, solution.x, data, solution.cost, config)
     return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations, solution.status,
-                     parallax, uncertainty)
+                     parallax, uncertainty, K_r_hat, K_s_hat, _focal_observed(uncertainty, prior))
 
 
 def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, depth_r_init=None,
-                    depth_s_init=None, config: WBAConfig = WBAConfig()) -> WBAResult:
+                    depth_s_init=None, focal_prior=None, config: WBAConfig = WBAConfig()) -> WBAResult:
     """:func:`solve_wba` on dense flow fields; depths come back as ``(H, W)`` / ``(H_s, W_s)``.
 
     ``flow_r2s`` ``(H, W, 2)`` and ``flow_s2r`` ``(H_s, W_s, 2)`` in pixels, ``(dx, dy)``;
@@ -354,5 +421,5 @@ def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, de
     result = _solve_sites(T_init, columns(flow_r2s), jnp.reshape(weight_r, (-1,)), columns(flow_s2r),
                           jnp.reshape(weight_s, (-1,)), K_r, K_s,
                           None if depth_r_init is None else jnp.reshape(depth_r_init, (-1,)),
-                          None if depth_s_init is None else jnp.reshape(depth_s_init, (-1,)), config)
+                          None if depth_s_init is None else jnp.reshape(depth_s_init, (-1,)), focal_prior, config)
     return result._replace(depth_r=result.depth_r.reshape(h_r, w_r), depth_s=result.depth_s.reshape(h_s, w_s))

@@ -27,6 +27,13 @@ Pose derivatives for the left update ``T <- exp(v, w) T`` (``(v, w)`` order):
 Depth derivative: ``dX/dZ = A rho``, ``J_Z = g . (A rho)``. Points with ``X_z <= min_depth``
 get zero weight (as in the reference, whose residual is zero there).
 
+Focal columns (unknown intrinsics, :mod:`dtvsfm_jax.wba.calibration`), one per log focal
+length ``e`` after the six pose columns, ``P = 6 + k``: scaling camera ``b``'s focal
+moves the projection about the principal point, ``(du, dv)/de_b = (u - cx, v - cy)``;
+scaling camera ``a``'s moves the ray, ``d rho / de_a = -(rho_x, rho_y, 0)``, so
+``dX/de_a = -Z A (rho_x, rho_y, 0)`` and the column is ``g . dX/de_a``. A shared focal
+(both cameras) is the sum of the two. Every pass below is written for any ``P``.
+
 Fused Schur reduction. With ``J`` the site's 2x6 pose Jacobian, ``j`` its depth column
 (2,), ``H_dd = w |j|^2`` and ``H_dd~`` its damped value (:func:`solvers.damp_local`), the site's share of the reduced system is::
 
@@ -76,6 +83,9 @@ class Direction:
       backward: False for ``a = r, b = s`` (``A = R, c = t``), True for ``a = s, b = r``
         (``A = R^T, c = -R^T t``).
       min_depth: points with ``X_z <= min_depth`` count as behind camera ``b``.
+      focal_columns: per log-focal column after the pose's six, whether it scales the
+        focal of camera ``a`` and of camera ``b`` (:func:`dtvsfm_jax.wba.calibration.focal_columns`);
+        empty where K is known.
     """
 
     T: jnp.ndarray
@@ -86,16 +96,17 @@ class Direction:
     depth: jnp.ndarray
     backward: bool
     min_depth: float
+    focal_columns: tuple = ()
 
 
 jax.tree_util.register_dataclass(Direction, data_fields=["T", "K_a", "K_b", "sites", "weights", "depth"],
-                                 meta_fields=["backward", "min_depth"])
+                                 meta_fields=["backward", "min_depth", "focal_columns"])
 
 
 class DirectionTerms(NamedTuple):
     """Per-pixel Jacobian rows and residuals of one direction (module docstring).
 
-    ``J_u``, ``J_v``: tuples of six ``(N,)`` arrays, ``d/d(v, w)`` of ``u`` and ``v``;
+    ``J_u``, ``J_v``: tuples of ``P`` ``(N,)`` arrays, ``d/d(v, w[, e])`` of ``u`` and ``v``;
     ``J_u_Z``, ``J_v_Z``: ``(N,)``, the depth column ``j``; ``e_u``, ``e_v``: ``(N,)``
     residual ``e``; ``w``: ``(N,)`` weight, zeroed for points behind camera ``b``.
     """
@@ -112,7 +123,7 @@ class DirectionTerms(NamedTuple):
 class DirectionBlocks(NamedTuple):
     """One direction's Gauss-Newton blocks and cost (see :mod:`solvers.arrowhead`).
 
-    ``H_pp`` (6, 6), ``H_pd`` (6, N), ``H_dd`` (N,), ``g_p`` (6,), ``g_d`` (N,),
+    ``H_pp`` (P, P), ``H_pd`` (P, N), ``H_dd`` (N,), ``g_p`` (P,), ``g_d`` (N,),
     ``cost = 1/2 sum w |e|^2``.
     """
 
@@ -127,8 +138,8 @@ class DirectionBlocks(NamedTuple):
 class ReducedShare(NamedTuple):
     """One direction's share of the damped Schur-reduced system (module docstring).
 
-    ``S`` (6, 6) the reduced matrix ``sum_i S_i``, ``b`` (6,) its right-hand side
-    ``sum_i b_i``, ``diag_pp`` (6,) ``diag(H_pp)`` for the Marquardt damping.
+    ``S`` (P, P) the reduced matrix ``sum_i S_i``, ``b`` (P,) its right-hand side
+    ``sum_i b_i``, ``diag_pp`` (P,) ``diag(H_pp)`` for the Marquardt damping.
     """
 
     S: jnp.ndarray
@@ -195,9 +206,24 @@ def direction_terms(direction: Direction) -> DirectionTerms:
     def depth_entry(g):
         return g[0] * m[0] + g[1] * m[1] + g[2] * m[2]
 
+    A = R.T if direction.backward else R
+    dX_de_a = tuple(-depth * (A[k, 0] * rho_x + A[k, 1] * rho_y) for k in range(3))  # -Z A (rho_x, rho_y, 0)
+
+    def focal_row(g, offset):
+        """The focal columns of one residual row; ``offset`` ``= u - cx`` or ``v - cy`` (camera ``b``)."""
+        columns = []
+        for scales_a, scales_b in direction.focal_columns:
+            column = jnp.zeros_like(iz)
+            if scales_a:
+                column = column + g[0] * dX_de_a[0] + g[1] * dX_de_a[1] + g[2] * dX_de_a[2]
+            if scales_b:
+                column = column + offset
+            columns.append(column)
+        return tuple(columns)
+
     w = jnp.where(in_front, weights, jnp.zeros_like(weights))
-    return DirectionTerms(pose_row(g_u), pose_row(g_v), depth_entry(g_u), depth_entry(g_v), u - sites[2],
-                          v - sites[3], w)
+    return DirectionTerms(pose_row(g_u) + focal_row(g_u, u - cx), pose_row(g_v) + focal_row(g_v, v - cy),
+                          depth_entry(g_u), depth_entry(g_v), u - sites[2], v - sites[3], w)
 
 
 def direction_cost(direction: Direction):
@@ -327,18 +353,21 @@ class DirectionTrial(NamedTuple):
     local_step: jnp.ndarray
 
 
-def direction_trial(direction: Direction, dp, T_trial, damping, next_damping) -> DirectionTrial:
+def direction_trial(direction: Direction, dp, cameras_trial, damping, next_damping) -> DirectionTrial:
     """Depth step at ``direction``, trial point, cost and reduced share there, in one pass.
 
     ``dp`` is the global step computed at ``direction`` with ``damping``; the depths move
-    by the back-substituted ``dd`` (clamped at ``min_depth``) and the pose to ``T_trial``
-    (``exp(dp) T``); the trial's share of the next reduced system is damped with
-    ``next_damping``.
+    by the back-substituted ``dd`` (clamped at ``min_depth``) and the globals to
+    ``cameras_trial = (T, K_a, K_b)`` at the retracted globals (``exp(dp) T``, and the
+    intrinsics of the moved focal lengths); the trial's share of the next reduced system
+    is damped with ``next_damping``.
     """
-    direction, dp, T_trial, damping, next_damping = _own_pass(direction, dp, T_trial, damping, next_damping)
+    direction, dp, cameras_trial, damping, next_damping = _own_pass(direction, dp, cameras_trial, damping,
+                                                                    next_damping)
     dd = _depth_step(direction_terms(direction), damping, dp)
     depth = jnp.maximum(direction.depth + dd, direction.min_depth)
-    moved = dataclasses.replace(direction, T=T_trial, depth=depth)
+    T_trial, K_a_trial, K_b_trial = cameras_trial
+    moved = dataclasses.replace(direction, T=T_trial, K_a=K_a_trial, K_b=K_b_trial, depth=depth)
     terms = direction_terms(moved)
     pairs, products = _reduction_terms(terms, next_damping)
     residual = terms.w * (terms.e_u * terms.e_u + terms.e_v * terms.e_v)

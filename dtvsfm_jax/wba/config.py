@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from dtvsfm_jax.geometry import MIN_DEPTH
+from dtvsfm_jax.wba.calibration import CALIBRATIONS
 from solvers import AbstractAdjoint, Implicit, LevenbergMarquardt, LoopMode
 
 #: The WBA's Levenberg-Marquardt: 10 iterations of ``lax.scan``, damping from ``1e-4``,
@@ -30,6 +31,10 @@ class WBAConfig:
       min_depth: lower clamp of the depths and the in-front test.
       jacobian: "closed_form" or "autodiff" (reference).
       min_parallax_px: threshold of the ``parallax_ok`` flag (pixels).
+      calibration: "known" (``K_r``, ``K_s`` fixed), "shared_focal" or "two_focals"
+        (:mod:`dtvsfm_jax.wba.calibration`).
+      focal_prior_weight: strength of the weak focal prior, per unit of total weight
+        (:mod:`dtvsfm_jax.wba.calibration`); unused where K is known.
     """
 
     solver: LevenbergMarquardt = WBA_SOLVER
@@ -38,7 +43,13 @@ class WBAConfig:
     min_depth: float = MIN_DEPTH
     jacobian: str = "closed_form"
     min_parallax_px: float = 0.5
+    calibration: str = "known"
+    focal_prior_weight: float = 1e-4
 
     def __post_init__(self):
         if self.jacobian not in ("closed_form", "autodiff"):
             raise ValueError(f"WBAConfig.jacobian must be 'closed_form' or 'autodiff', got {self.jacobian!r}")
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"WBAConfig.calibration must be one of {CALIBRATIONS}, got {self.calibration!r}")
+        if not self.focal_prior_weight > 0:
+            raise ValueError(f"WBAConfig.focal_prior_weight must be positive, got {self.focal_prior_weight}")
