@@ -2,7 +2,8 @@
 
 Files (``run`` and ``demo`` write the same set)::
 
-    pose.json            R, t, T_0to1 (4x4), scale convention, flags, timings, history
+    pose.json            R, t, T_0to1 (4x4), scale convention, flags, timings, history, the pose
+                         covariance and its standard deviations, the calibration mode and K_r, K_s
     depth_r.npy/.png     reference depth (float32, unit of t; 0 = unknown) and a colour map
     depth_s.npy/.png     source depth, likewise
     confidence_r.png     flow confidences (grey, white = 1)
@@ -59,8 +60,12 @@ def read_ply_vertices(path: Path) -> np.ndarray:
     return np.frombuffer(data[end:], dtype=PLY_VERTEX)
 
 
-def write_result(out_dir, result, image_r: np.ndarray, K_r: np.ndarray, extra_json: dict | None = None) -> Path:
-    """Write every output file of ``result`` into ``out_dir`` (created); returns ``pose.json``'s path."""
+def write_result(out_dir, result, image_r: np.ndarray, extra_json: dict | None = None) -> Path:
+    """Write every output file of ``result`` into ``out_dir`` (created); returns ``pose.json``'s path.
+
+    The point cloud is back-projected with the result's ``K_r`` (estimated where the focal
+    length was unknown).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = result.to_json()
@@ -82,7 +87,7 @@ def write_result(out_dir, result, image_r: np.ndarray, K_r: np.ndarray, extra_js
         _write_png(out / "flow_r2s.png", colourise_flow(result.flow_r2s))
         height, width = result.depth_r.shape
         valid = result.depth_r > 0
-        points = np.asarray(backproject(np.asarray(K_r, np.float32), np.asarray(pixel_grid(height, width)),
+        points = np.asarray(backproject(np.asarray(result.K_r, np.float32), np.asarray(pixel_grid(height, width)),
                                         np.asarray(result.depth_r, np.float32)))[valid]
         colours = (255 * np.clip(image_r, 0, 1)).astype(np.uint8)[valid]
         write_ply(out / "points_r.ply", points, colours)

@@ -72,8 +72,9 @@ def test_eval_pairs_errors_are_those_of_the_estimated_poses(evaluated):
     assert [entry["failed"] for entry in summary["per_pair"]] == [False, False, True]
     assert summary["per_pair"][2]["failure_reason"]
     assert max(errors[:2]) < 20.0
-    for entry in summary["per_pair"][:2]:  # the pose covariance's standard deviations, none for the failed pair
+    for entry, record in zip(summary["per_pair"][:2], records):  # the covariance's standard deviations; the focal
         assert 0.0 < entry["rotation_std_deg"] < 10.0 and 0.0 < entry["translation_direction_std_deg"] < 90.0
+        assert (entry["focal_r"], entry["focal_s"]) == pytest.approx((record.K0[0, 0], record.K1[0, 0]), rel=1e-6)
     assert summary["per_pair"][2]["rotation_std_deg"] is None
     auc = [summary[f"auc@{t}"] for t in (5, 10, 20)]
     mean_ap = [summary[f"map@{t}"] for t in (5, 10, 20)]

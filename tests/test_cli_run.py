@@ -69,6 +69,25 @@ def test_run_writes_every_output_without_nan(pair_files, tmp_path, capsys):
     assert "dtvsfm: flow" in capsys.readouterr().err  # the progress display
 
 
+def test_run_without_intrinsics_estimates_one_focal_and_writes_K(pair_files, tmp_path, capsys):
+    folder, pair, _ = pair_files
+    out = tmp_path / "out"
+    status = main(["run", str(folder / "a.png"), str(folder / "b.png"), "--out", str(out), "--refinement-iterations", "0"])
+    assert status == 0
+    summary = json.loads((out / "pose.json").read_text())
+    assert summary["calibration"] == "shared_focal" and any("no --intrinsics" in note for note in summary["notes"])
+    K_r, K_s = np.asarray(summary["K_r"]), np.asarray(summary["K_s"])
+    np.testing.assert_allclose(K_r, K_s)
+    np.testing.assert_allclose(K_r[:2, 2], [(96 - 1) / 2, (72 - 1) / 2])  # the image centre
+    assert summary["focal_r"] == K_r[0, 0] == K_r[1, 1] and 0.25 * 96 < summary["focal_r"] < 4 * 96
+    assert summary["flags"]["focal_source_r"] == "search" and len(summary["focal_std_px"]) == 1
+    assert np.asarray(summary["pose_covariance"]).shape == (7, 7)
+    assert (out / "points_r.ply").exists() and "estimated K_r" in capsys.readouterr().out
+    assert main(["run", str(folder / "a.png"), str(folder / "b.png"), "--calibration", "known",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "--calibration known needs --intrinsics" in _error_line(capsys)
+
+
 def test_run_resizes_a_second_image_of_another_size(pair_files, tmp_path, capsys):
     folder, pair, intrinsics = pair_files
     big = cv2.resize(pair.image_s, (192, 144))
@@ -131,10 +150,12 @@ def test_pipeline_options_reach_the_config():
     add_pipeline_arguments(parser)
     config = config_from_args(parser.parse_args(
         ["--refinement-depth", "network", "--rbf-sigma", "0.5", "--ransac-polish-iterations", "0",
-         "--wba-depth-start", "ones", "--refinement-iterations", "2", "--forward-only", "--ransac-seed", "4"]))
+         "--wba-depth-start", "ones", "--refinement-iterations", "2", "--forward-only", "--ransac-seed", "4",
+         "--calibration", "two_focals", "--focal-prior", "80"]))
     assert (config.refinement.depth, config.refinement.rbf_sigma, config.ransac.polish_iterations,
             config.wba_depth_start, config.refinement.iterations, config.use_backward_flow,
-            config.seed) == ("network", 0.5, 0, "ones", 2, False, 4)
+            config.seed, config.wba.calibration, config.focal_prior) == ("network", 0.5, 0, "ones", 2, False, 4,
+                                                                         "two_focals", 80.0)
     assert config.ransac_backend == "opencv" and config.mask == PipelineConfig().mask
     config = config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-polish-iterations", "7",
                                                  "--wba-iterations", "3", "--gamma", "0.2"]))
@@ -144,3 +165,6 @@ def test_pipeline_options_reach_the_config():
         config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-method", "usac_magsac"]))
     with pytest.raises(SystemExit):
         parser.parse_args(["--refinement-depth", "stereo"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--calibration", "guess"])
+    assert config_from_args(parser.parse_args([])).wba.calibration == "known"

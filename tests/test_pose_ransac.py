@@ -225,14 +225,16 @@ def test_host_polish_reaches_the_pose_through_padding_and_outliers():
     R0, t0 = RotationAndDirection(R, t).retract(jnp.asarray([0.01, -0.01, 0.002, -0.003, 0.002]))
     T0 = np.eye(4)
     T0[:3, :3], T0[:3, 3] = R0, t0
-    unchanged, _ = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 0)
+    unchanged, _, start_cost = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 0)
     np.testing.assert_array_equal(unchanged, T0)
-    T1, inliers = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 30)
+    T1, inliers, cost = polish_relative_pose(T0, scene.points_r, scene.points_s, scene.K_r, scene.K_s, 1.0, 30)
     error = pose_error(T1, scene.T_0to1, sign_ambiguous=False)
     assert float(error.rotation) < 1e-3 and float(error.translation) < 1e-2
     assert inliers.shape == (300,)
     np.testing.assert_array_equal(inliers[scene.is_inlier], True)
     assert inliers[~scene.is_inlier].mean() < 0.1
+    # the MSAC cost: each outlier at most tau^2 = 1, the noise-free inliers nearly 0
+    assert cost < start_cost and cost <= (~inliers).sum() + 1e-3
 
 
 def _polish_data(scene, threshold_px, dtype):

@@ -2,7 +2,9 @@
 
 The pair is rendered with a fixed seed (:func:`dtvsfm_jax.data.synthetic.render_pair`);
 the command prints the rotation and translation-direction errors (degrees) and the
-reference-depth errors after median scaling, and writes the same outputs as ``run``.
+reference-depth errors after median scaling, and writes the same outputs as ``run``. With
+``--calibration shared_focal`` or ``two_focals`` the pair's intrinsics are withheld and the
+relative error of the estimated focal length(s) is printed too.
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ def _demo(args) -> int:
     if min(width, height) < MIN_IMAGE_SIDE:
         raise InputError(f"--size: {width}x{height} is smaller than {MIN_IMAGE_SIDE} px")
     pair = render_pair(args.seed, SceneConfig(width=width, height=height))
-    status = run_pair(args, pair.image_r, pair.image_s, pair.K, pair.K, notes=[],
+    withheld = args.calibration not in (None, "known")
+    K = None if withheld else pair.K
+    status = run_pair(args, pair.image_r, pair.image_s, K, K, notes=[],
                       extra_json={"demo": {"seed": args.seed, "size": [width, height]}})
     if status != 0:
         return status
@@ -40,6 +44,8 @@ def _demo(args) -> int:
     depth = median_scaled_depth_errors(np.load(Path(args.out) / "depth_r.npy"), pair.depth_r)
     evaluation = {"rotation_error_deg": float(errors.rotation), "translation_error_deg": float(errors.translation),
                   "depth_abs_rel_median_scaled": float(depth.l1_rel), "depth_l1_inv_median_scaled": float(depth.l1_inv)}
+    if withheld:
+        evaluation["focal_error_rel"] = [abs(summary[key] / pair.K[0, 0] - 1.0) for key in ("focal_r", "focal_s")]
     summary["evaluation"] = evaluation
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False))
     if args.json:
@@ -47,6 +53,8 @@ def _demo(args) -> int:
     print(f"rotation error:              {evaluation['rotation_error_deg']:.3f} deg")
     print(f"translation direction error: {evaluation['translation_error_deg']:.3f} deg")
     print(f"depth abs. rel. error (median-scaled, reference view): {evaluation['depth_abs_rel_median_scaled']:.4f}")
+    if withheld:
+        print("focal length relative error:  " + ", ".join(f"{e:.4f}" for e in evaluation["focal_error_rel"]))
     print("time per stage (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["timings_ms"].items()),
           file=sys.stderr)
     return 0

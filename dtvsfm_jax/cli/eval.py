@@ -16,8 +16,12 @@
   intrinsics, so ``--intrinsics`` is required there.
 
 Every sub-command prints a table, takes the pipeline's options, and writes ``--json`` with
-its results, the command line and the configuration. Bad input (a missing file, a
-malformed line) is one error line and exit status 2.
+its results, the command line and the configuration. With ``--calibration shared_focal``
+or ``two_focals``, ``eval pairs`` and ``eval demon`` withhold the dataset's intrinsics from
+the pipeline (the focal lengths are estimated, the principal point at the image centre)
+and each pair's row gives the estimated ``focal_r``, ``focal_s``; the sequences keep
+their intrinsics as the start. Bad input (a missing file, a malformed line) is one error
+line and exit status 2.
 """
 
 from __future__ import annotations
@@ -115,6 +119,18 @@ def _check_pair_files(records, images: Path, depth_dir: Path | None) -> None:
                              f"{record.name1})")
 
 
+def _estimator(args):
+    """The pipeline's ``run``; under an unknown-focal calibration one that withholds the intrinsics."""
+    pipeline = TwoViewSfM(config_from_args(args))
+    if pipeline.config.wba.calibration == "known":
+        return pipeline.run
+
+    def without_intrinsics(image_r, image_s, K_r, K_s):
+        return pipeline.run(image_r, image_s)
+
+    return without_intrinsics
+
+
 def _eval_pairs(args) -> int:
     records = read_pairs(args.pairs)
     if not records:
@@ -127,8 +143,7 @@ def _eval_pairs(args) -> int:
         raise InputError(f"--plot must name a .png file, got {args.plot}")
     records = records[:limit] if limit else records
     _check_pair_files(records, images, depth_dir)
-    pipeline = TwoViewSfM(config_from_args(args))
-    evaluation = evaluate_pairs(iter_pair_samples(records, images, depth_dir, resize), pipeline.run,
+    evaluation = evaluate_pairs(iter_pair_samples(records, images, depth_dir, resize), _estimator(args),
                                 total=len(records), description="eval pairs")
     print(format_pairs_table(evaluation))
     if args.json:
@@ -165,7 +180,7 @@ def demon_files(root) -> list[Path]:
 
 def _eval_demon(args) -> int:
     limit = _checked_limit(args.limit)
-    pipeline = TwoViewSfM(config_from_args(args))
+    estimator = _estimator(args)
     evaluations = {}
     for path in demon_files(args.root):
         total = len(demon_sample_names(path))
@@ -174,7 +189,7 @@ def _eval_demon(args) -> int:
             samples = (sample for _, sample in zip(range(limit), samples))
             total = min(total, limit)
         name = path.stem.removesuffix("_test")
-        evaluations[name] = evaluate_demon(samples, pipeline.run, total=total, description=f"eval {name}")
+        evaluations[name] = evaluate_demon(samples, estimator, total=total, description=f"eval {name}")
     print(format_demon_table(evaluations))
     if args.json:
         _write_json(args.json, {name: e.to_json() for name, e in evaluations.items()}, args)

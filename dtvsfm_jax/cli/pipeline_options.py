@@ -20,6 +20,7 @@ from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline.config import (DEPTH_SOURCES, DEPTH_STARTS, FLOW_BACKENDS, JAX_RANSAC, REFINEMENT_DEPTHS,
                                         PipelineConfig, replace_fields)
 from dtvsfm_jax.pose.estimator_config import ESTIMATOR_METHODS
+from dtvsfm_jax.wba.calibration import CALIBRATIONS
 
 #: The RANSAC backends by name, and the default ``config.ransac`` of each.
 RANSAC_BACKENDS = {"opencv": PipelineConfig().ransac, "jax": JAX_RANSAC}
@@ -31,7 +32,7 @@ class PipelineOption:
 
     ``paths`` maps a backend name to the field's dotted path, or a single path shared by
     both; ``value`` is what a bare flag (no argument) stores, None for an option with an
-    argument.
+    argument; ``type`` the argument's type where the field's default (None) does not say it.
     """
 
     flag: str
@@ -39,6 +40,7 @@ class PipelineOption:
     help: str
     choices: tuple[str, ...] | None = None
     value: Any = None
+    type: type | None = None
 
     def path(self, backend: str) -> str | None:
         return self.paths if isinstance(self.paths, str) else self.paths.get(backend)
@@ -69,6 +71,12 @@ PIPELINE_OPTIONS = (
     PipelineOption("--rbf-sigma", "refinement.rbf_sigma", "RBF width in pixels"),
     PipelineOption("--forward-only", "use_backward_flow", "use only the reference-to-source flow", value=False),
     PipelineOption("--ransac-seed", "seed", "seed of the RANSAC sampling"),
+    PipelineOption("--calibration", "wba.calibration",
+                   "intrinsics: known, or the focal length estimated (one for both images, or one each; the principal "
+                   "point at the image centre where no intrinsics are given)", CALIBRATIONS),
+    PipelineOption("--focal-prior", "focal_prior",
+                   "with an unknown focal length: the focal length (pixels) to start from and centre the weak prior on, "
+                   "instead of the given intrinsics' or the estimate from the fundamental matrix", type=float),
 )
 
 
@@ -89,7 +97,7 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
             continue
         backend = "opencv" if option.path("opencv") is not None else "jax"
         default = _field_value(PipelineConfig(ransac=RANSAC_BACKENDS[backend]), option.path(backend))
-        group.add_argument(option.flag, dest=option.dest, type=type(default), default=None,
+        group.add_argument(option.flag, dest=option.dest, type=option.type or type(default), default=None,
                            choices=list(option.choices) if option.choices else None,
                            help=f"{option.help} (default: {default})")
 

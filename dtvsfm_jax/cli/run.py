@@ -1,11 +1,14 @@
-"""``dtvsfm run IMG0 IMG1 --intrinsics FX FY CX CY ...``: the pipeline on one image pair.
+"""``dtvsfm run IMG0 IMG1 [--intrinsics FX FY CX CY ...]``: the pipeline on one image pair.
 
 The intrinsics are those of the images as stored; ``--resize W H`` resizes both images
 and scales the intrinsics with them (row 0 by ``W'/W``, row 1 by ``H'/H``). When the second
 image's size differs from the first's, it is resized to the first's size, its intrinsics
-are scaled accordingly, and a note says so. Exit status: 0 on success, 1 when the pair
-yields no pose (``pose.json`` then carries ``failed`` and ``failure_reason``), 2 on bad
-input.
+are scaled accordingly, and a note says so. Without ``--intrinsics`` the calibration
+defaults to "shared_focal": one focal length for both images is estimated (started from
+the RANSAC's fundamental matrix, or ``--focal-prior``), with the principal point at the
+image centre, and ``pose.json`` gives the estimated ``K_r`` and ``K_s`` (of the images as
+processed, after any resizing). Exit status: 0 on success, 1 when the pair yields no pose
+(``pose.json`` then carries ``failed`` and ``failure_reason``), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -35,12 +38,12 @@ def intrinsics_matrix(values, name: str) -> np.ndarray:
 
 
 def run_pair(args, image_r, image_s, K_r, K_s, notes: list[str], extra_json=None) -> int:
-    """Run the pipeline, write the outputs and the JSON; the exit status."""
+    """Run the pipeline, write the outputs and the JSON; the exit status (``K_r``, ``K_s`` may be None)."""
     pipeline = TwoViewSfM(config_from_args(args), on_stage=print_stage)
     result = pipeline.run(image_r, image_s, K_r, K_s)
     extra = {"notes": notes, "command": "dtvsfm " + " ".join(sys.argv[1:]), **(extra_json or {})}
     out_dir = Path(args.out)
-    write_result(out_dir, result, image_r, K_r, extra_json=extra)
+    write_result(out_dir, result, image_r, extra_json=extra)
     summary = json.loads((out_dir / "pose.json").read_text())
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -52,18 +55,34 @@ def run_pair(args, image_r, image_s, K_r, K_s, notes: list[str], extra_json=None
         return 1
     np.set_printoptions(precision=5, suppress=True)
     print(f"T_0to1 (||t|| = 1):\n{result.T_0to1}")
+    if result.calibration != "known":
+        print(f"estimated K_r:\n{result.K_r}\nestimated K_s:\n{result.K_s}")
+    if result.rotation_std_deg is not None:
+        print(f"standard deviations: rotation {result.rotation_std_deg:.3f} deg, translation direction "
+              f"{result.translation_direction_std_deg:.3f} deg")
     print(f"outputs written to {out_dir}")
     return 0
 
 
 def _run(args) -> int:
     image_r, image_s = read_image(args.image0), read_image(args.image1)
-    K_r = intrinsics_matrix(args.intrinsics, "--intrinsics")
-    K_s = intrinsics_matrix(args.intrinsics1, "--intrinsics1") if args.intrinsics1 else K_r.copy()
+    notes = []
+    if args.intrinsics is None:
+        if args.intrinsics1:
+            raise InputError("--intrinsics1 needs --intrinsics")
+        if args.calibration == "known":
+            raise InputError("--calibration known needs --intrinsics FX FY CX CY")
+        if args.calibration is None:
+            args.calibration = "shared_focal"
+            notes.append("no --intrinsics: one focal length for both images is estimated (--calibration shared_focal), "
+                         "the principal point at the image centre")
+        K_r = K_s = None
+    else:
+        K_r = intrinsics_matrix(args.intrinsics, "--intrinsics")
+        K_s = intrinsics_matrix(args.intrinsics1, "--intrinsics1") if args.intrinsics1 else K_r.copy()
     for path, image in ((args.image0, image_r), (args.image1, image_s)):
         if min(image.shape[:2]) < MIN_IMAGE_SIDE:
             raise InputError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, smaller than {MIN_IMAGE_SIDE} px")
-    notes = []
     if args.resize:
         if min(args.resize) < MIN_IMAGE_SIDE:
             raise InputError(f"--resize: {args.resize[0]}x{args.resize[1]} is smaller than {MIN_IMAGE_SIDE} px")
@@ -71,7 +90,8 @@ def _run(args) -> int:
         image_s, K_s = resize_with_intrinsics(image_s, K_s, tuple(args.resize))
     if image_s.shape != image_r.shape:
         notes.append(f"{args.image1} ({image_s.shape[1]}x{image_s.shape[0]}) resized to "
-                     f"{image_r.shape[1]}x{image_r.shape[0]}, its intrinsics scaled to match")
+                     f"{image_r.shape[1]}x{image_r.shape[0]}" + (", its intrinsics scaled to match" if K_s is not None
+                                                                 else ""))
         image_s, K_s = resize_with_intrinsics(image_s, K_s, (image_r.shape[1], image_r.shape[0]))
     return run_pair(args, image_r, image_s, K_r, K_s, notes)
 
@@ -81,8 +101,9 @@ def register(subparsers) -> None:
                                    description=__doc__.split("\n\n")[0])
     parser.add_argument("image0", help="reference image")
     parser.add_argument("image1", help="source image")
-    parser.add_argument("--intrinsics", nargs=4, type=float, required=True, metavar=("FX", "FY", "CX", "CY"),
-                        help="intrinsics of image0 as stored (also of image1 unless --intrinsics1)")
+    parser.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                        help="intrinsics of image0 as stored (also of image1 unless --intrinsics1); without them the "
+                             "focal length is estimated (--calibration shared_focal)")
     parser.add_argument("--intrinsics1", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
                         help="intrinsics of image1 as stored")
     parser.add_argument("--resize", nargs=2, type=int, metavar=("W", "H"), help="resize both images first")

@@ -95,7 +95,8 @@ def write_pairs(path, records) -> None:
 def resize_with_intrinsics(image: np.ndarray, K: np.ndarray, size: tuple[int, int]):
     """``image`` resized to ``size = (W', H')`` and its ``K`` scaled to match.
 
-    Area averaging when shrinking, bilinear when enlarging. Returns ``(image, K')``.
+    Area averaging when shrinking, bilinear when enlarging. Returns ``(image, K')``
+    (``K' = None`` for ``K = None``: an image whose intrinsics are to be estimated).
     """
     height, width = image.shape[:2]
     new_width, new_height = int(size[0]), int(size[1])
@@ -104,4 +105,6 @@ def resize_with_intrinsics(image: np.ndarray, K: np.ndarray, size: tuple[int, in
     shrinking = new_width * new_height < width * height
     interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
     resized = cv2.resize(image, (new_width, new_height), interpolation=interpolation)
+    if K is None:
+        return resized, None
     return resized, scale_intrinsics(np.asarray(K, np.float64), (width, height), (new_width, new_height))

@@ -22,8 +22,10 @@ two-view depth is known only up to the scale of ``t``), averaged over the pairs
 depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estimated
 ``T_0to1`` (4x4), ``rotation_error_deg``, ``translation_error_deg``, ``pose_error_deg``,
 ``time_ms``, ``failed``, ``failure_reason``, the estimator's predicted ``rotation_std_deg`` and
-``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`; null where it gives
-none) and, with ground-truth depth, ``depth``.
+``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`), the focal lengths of
+the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
+calibration is unknown), null where the estimator gives none, and, with ground-truth
+depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -61,13 +63,16 @@ class PairOutcome:
     depth: DepthErrors | None = None
     rotation_std_deg: float | None = None
     translation_direction_std_deg: float | None = None
+    focal_r: float | None = None
+    focal_s: float | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
                  "rotation_error_deg": self.rotation_error, "translation_error_deg": self.translation_error,
                  "pose_error_deg": self.pose_error, "time_ms": self.time_ms, "failed": self.failed,
                  "failure_reason": self.failure_reason, "rotation_std_deg": self.rotation_std_deg,
-                 "translation_direction_std_deg": self.translation_direction_std_deg}
+                 "translation_direction_std_deg": self.translation_direction_std_deg, "focal_r": self.focal_r,
+                 "focal_s": self.focal_s}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -112,6 +117,10 @@ class PairsEvaluation:
         return summary
 
 
+def _focal(K) -> float | None:
+    return None if K is None else float(K[0, 0])
+
+
 def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
     """Errors of one estimate against the sample's ground truth (see the module docstring)."""
     estimate = timed.estimate
@@ -127,7 +136,8 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        rotation_error=rotation, translation_error=translation, pose_error=pose,
                        time_ms=timed.time_ms, failed=bool(estimate.failed), failure_reason=estimate.failure_reason,
                        depth=depth, rotation_std_deg=getattr(estimate, "rotation_std_deg", None),
-                       translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None))
+                       translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None),
+                       focal_r=_focal(getattr(estimate, "K_r", None)), focal_s=_focal(getattr(estimate, "K_s", None)))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],

@@ -7,7 +7,8 @@ the attributes of :class:`TwoViewEstimate`: the pipeline's ``TwoViewSfM(config).
 points to source-camera points with ``||t|| = 1``; the depth maps are in the unit of
 ``t`` (0 = unknown), or None for an estimator that gives no dense depth. Optional
 attributes, read where present (None otherwise): the predicted ``rotation_std_deg`` and
-``translation_direction_std_deg`` of the pipeline's pose covariance.
+``translation_direction_std_deg`` of the pipeline's pose covariance, and its intrinsics
+``K_r``, ``K_s`` (estimated where the focal lengths are unknown).
 """
 
 from __future__ import annotations

@@ -12,7 +12,9 @@ the previous round's ``(T, Z_r, Z_s)`` (:mod:`.refinement`) and then run the bun
 adjustment again, warm-started from the previous solution. ``Z`` is the previous
 round's WBA depth, or, given the depth network's inputs, the network's depth at the
 previous round's pose (:mod:`.refinement_depth`); the warm start uses the WBA depth
-either way. Rounds ``1..N`` are a
+either way. Where the focal lengths are unknown, each round starts from the previous
+round's intrinsics (and its induced flow uses them), and every round's focal prior is
+centred on the focal lengths of the start. Rounds ``1..N`` are a
 ``lax.scan``, so the compiled program does not grow with ``N``.
 
 Sites are the ``H * W`` pixels of each image, followed by optional extra sites (sparse
@@ -38,6 +40,7 @@ from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
 from dtvsfm_jax.wba import PoseUncertainty, WBAConfig, solve_wba
+from dtvsfm_jax.wba.calibration import initial_log_focals
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -74,6 +77,9 @@ class RefinedGeometry(NamedTuple):
     depth_s: jnp.ndarray
     parallax_ok: jnp.ndarray
     uncertainty: PoseUncertainty  # of the last round's solution
+    K_r: jnp.ndarray  # (3, 3), the last round's intrinsics (estimated where the focal lengths are unknown)
+    K_s: jnp.ndarray
+    focal_observed: jnp.ndarray  # (k,)
     history: RefinementHistory
 
 
@@ -112,7 +118,8 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
       T_init: ``(4, 4)`` initial pose (RANSAC).
       forward, backward: the reference-to-source and source-to-reference evidence; the
         extra sites' count ``M`` may be 0.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics; where ``wba.calibration`` makes the focal lengths
+        unknown, the start, and the centre of every round's focal prior.
       refinement: rounds, referee depth, RBF width and flow mix.
       wba: the bundle adjustment of every round.
       depth_start: "both", "triangulated" or "ones" (module docstring).
@@ -127,8 +134,11 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
     n_dense = height * width
     T_init = T_init.astype(forward.flow.dtype)
 
-    def solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s):
-        solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba)
+    focal_prior = jnp.exp(initial_log_focals(K_r, K_s, wba.calibration))  # every round's prior: the start's
+
+    def solve_round(T, K_round_r, K_round_s, sites_r, sites_s, site_depth_r, site_depth_s):
+        solution = solve_wba(T, *sites_r, *sites_s, K_round_r, K_round_s, site_depth_r, site_depth_s,
+                             focal_prior=focal_prior, config=wba)
         record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
         observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
         return solution, record, observed
@@ -137,12 +147,12 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
     T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
     starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
-    rounds = [solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s))
+    rounds = [solve_round(T_init, K_r, K_s, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s))
               for start in starts]
     first, record0, observed0 = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
 
-    def referee_depths(T, site_depth_r, site_depth_s):
-        """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
+    def referee_depths(T, K_r, K_s, site_depth_r, site_depth_s):
+        """Per site, the depth of the induced flow: the WBA's, or the network's at ``T`` (and ``K_r``, ``K_s``)."""
         if depth_network is None:
             return site_depth_r, site_depth_s
 
@@ -159,24 +169,28 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
 
         return at_sites(depth_r, sites_r), at_sites(depth_s, sites_s)
 
+    def last_of(solution):
+        """What the result keeps of the last round only."""
+        return solution.parallax_ok, solution.uncertainty, solution.K_r, solution.K_s, solution.focal_observed
+
     def one_round(carry, _):
-        T, site_depth_r, site_depth_s = carry
-        referee_r, referee_s = referee_depths(T, site_depth_r, site_depth_s)
+        T, K_r, K_s, site_depth_r, site_depth_s = carry
+        referee_r, referee_s = referee_depths(T, K_r, K_s, site_depth_r, site_depth_s)
         refine = partial(refine_sites, to_size=(height, width), sigma=refinement.rbf_sigma, alpha=refinement.flow_mix)
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
-        solution, record, observed = solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s)
-        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, solution.uncertainty,
-                                                                  observed)
+        solution, record, observed = solve_round(T, K_r, K_s, refined_r, refined_s, site_depth_r, site_depth_s)
+        carry = (solution.T, solution.K_r, solution.K_s, solution.depth_r, solution.depth_s)
+        return carry, (record, last_of(solution), observed)
 
-    (T, site_depth_r, site_depth_s), (history, parallax, uncertainty, (observed_r, observed_s)) = jax.lax.scan(
-        one_round, (first.T, first.depth_r, first.depth_s), None, length=refinement.iterations)
+    (T, _, _, site_depth_r, site_depth_s), (history, last, (observed_r, observed_s)) = jax.lax.scan(
+        one_round, (first.T, first.K_r, first.K_s, first.depth_r, first.depth_s), None, length=refinement.iterations)
     prepend_first = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
     history = jax.tree_util.tree_map(prepend_first, record0, history)
-    parallax = prepend_first(first.parallax_ok, parallax)
-    uncertainty = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1], first.uncertainty, uncertainty)
+    parallax, uncertainty, K_r, K_s, focal_observed = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1],
+                                                                             last_of(first), last)
     observed_r = jnp.concatenate([observed0[0][None], observed_r])
     observed_s = jnp.concatenate([observed0[1][None], observed_s])
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
     depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
-    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], uncertainty, history)
+    return RefinedGeometry(T, depth_r, depth_s, parallax, uncertainty, K_r, K_s, focal_observed, history)

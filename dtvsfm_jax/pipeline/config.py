@@ -172,6 +172,10 @@ class PipelineConfig:
       min_correspondences: fewer confident correspondences (in the RANSAC sample, or
         weighted pixels after the mask) than this is a failure.
       seed: seed of the RANSAC sampling, for reproducible runs.
+      focal_prior: where ``wba.calibration`` makes the focal length unknown, the focal
+        length (pixels of the images as given to the pipeline) to start from and centre
+        the weak focal prior on; None: the given intrinsics', or else estimated from the
+        RANSAC's fundamental matrix (:mod:`.initial_pose`). Unused where K is known.
     """
 
     flow_backend: str = "classical"
@@ -186,6 +190,7 @@ class PipelineConfig:
     use_sparse_matches: bool = True
     min_correspondences: int = 30
     seed: int = 0
+    focal_prior: float | None = None
 
     def __post_init__(self):
         _check([
@@ -198,6 +203,7 @@ class PipelineConfig:
             (self.depth_source in DEPTH_SOURCES,
              f"depth_source must be one of {DEPTH_SOURCES}, got {self.depth_source!r}"),
             (self.min_correspondences >= 8, "min_correspondences must be at least 8"),
+            (self.focal_prior is None or self.focal_prior > 0, f"focal_prior must be positive, got {self.focal_prior}"),
         ])
 
     @property

@@ -4,8 +4,9 @@ Both draw the grid sample of confident correspondences (both directions unless
 ``use_backward_flow`` is off; :mod:`.correspondences`), append the flow backend's sparse
 matches (unless ``use_sparse_matches`` is off), estimate the relative pose on them and
 polish it on their MSAC cost. They return an :class:`InitialPose`: the pose, whether it
-succeeded, the sample's size, the inlier count and the inlier flags of the sparse matches
-(which :func:`.post_flow.refine_initial_pose` keeps as extra WBA sites).
+succeeded, the sample's size, the inlier count, the inlier flags of the sparse matches
+(which :func:`.post_flow.refine_initial_pose` keeps as extra WBA sites) and the
+fundamental matrix of the initial model (the mask's).
 
 * :func:`host_initial_pose`: numpy on the host; OpenCV's or poselib's estimator
   (:mod:`dtvsfm_jax.pose.host_estimator`), then :func:`dtvsfm_jax.pose.polish.polish_relative_pose`.
@@ -13,6 +14,20 @@ succeeded, the sample's size, the inlier count and the inlier flags of the spars
 * :func:`jax_initial_pose`: pure JAX with static shapes; the RANSAC of
   :mod:`dtvsfm_jax.pose.ransac`, whose last stage is the same polish. The sample is drawn
   with a JAX key.
+
+Unknown focal lengths (``config.wba.calibration`` "shared_focal" or "two_focals") and no
+focal length given (neither ``K`` nor ``config.focal_prior``): the host backend runs the
+RANSAC on the fundamental matrix (:mod:`dtvsfm_jax.pose.fundamental_estimator`, seeded
+with ``config.seed``), takes Bougnoux's focal lengths from it
+(:mod:`dtvsfm_jax.pose.focal_from_fundamental`) as candidates beside a geometric grid,
+and starts from the candidate whose essential-matrix RANSAC and MSAC polish fit the
+correspondences best (:mod:`dtvsfm_jax.pose.focal_search`), with that pose, or from the
+size prior where the search brackets no minimum; the mask is that pose's
+(:func:`starting_intrinsics`). With a focal length given it runs as with
+known intrinsics, at that focal length. The JAX backend has no focal search: its
+starting focal length is the given one or the size prior 1.2 max(W, H), where it runs its
+essential-matrix RANSAC and polish. The bundle adjustment then refines the focal lengths
+(:mod:`dtvsfm_jax.wba.calibration`).
 
 Sparse matches travel as :class:`SparseMatches` padded with zero-weight entries to a
 multiple of :data:`SPARSE_BUCKET` (:func:`padded_sparse_matches`), so that pairs with
@@ -31,9 +46,14 @@ from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences
 from dtvsfm_jax.pipeline.config import HostRansacConfig, PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import sample_grid_correspondences, sample_grid_jax
+from dtvsfm_jax.pose.essential import fundamental_from_pose
+from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
+from dtvsfm_jax.pose.focal_search import search_focal
+from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
 from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
 from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
+from dtvsfm_jax.wba.calibration import with_focal
 
 #: Sparse matches are padded with zero-weight entries to a multiple of this many.
 SPARSE_BUCKET = 512
@@ -67,7 +87,9 @@ class InitialPose(NamedTuple):
 
     ``T`` (4, 4) with ``||t|| = 1``; ``success`` the estimator's verdict;
     ``num_correspondences`` the usable entries of its sample; ``num_inliers`` its inliers;
-    ``sparse_inliers`` ``(M,)`` float, 1 where a sparse match is an inlier of ``T``.
+    ``sparse_inliers`` ``(M,)`` float, 1 where a sparse match is an inlier of ``T``;
+    ``F`` ``(3, 3)`` the fundamental matrix of the model in pixels (``x_s^T F x_r = 0``),
+    whose inliers the mask keeps.
     """
 
     T: jax.Array
@@ -75,6 +97,7 @@ class InitialPose(NamedTuple):
     num_correspondences: jax.Array
     num_inliers: jax.Array
     sparse_inliers: jax.Array
+    F: jax.Array
 
 
 def padded_sparse_matches(sparse: SparseCorrespondences | None) -> SparseMatches:
@@ -91,20 +114,63 @@ def padded_sparse_matches(sparse: SparseCorrespondences | None) -> SparseMatches
     return SparseMatches(jnp.asarray(points_r), jnp.asarray(points_s), jnp.asarray(weights))
 
 
+def starting_intrinsics(K_r, K_s, image_size: tuple[int, int], config: PipelineConfig,
+                        searched_focal: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``(K_r, K_s, flags)``: the intrinsics a run starts from (module docstring).
+
+    Known calibration: ``K_r``, ``K_s`` as given. Otherwise the focal length(s) are
+    ``config.focal_prior`` where set, else the given ``K``'s, else ``searched_focal``
+    (:func:`dtvsfm_jax.pose.focal_search.search_focal`), else the size prior; the principal
+    point, aspect ratio and skew are the given ``K``'s, or the image centre, 1 and 0.
+    ``flags`` say where the focal lengths came from (``focal_source_r``, ``focal_source_s``:
+    "known", "focal_prior", "given", "search" or "size_prior") and give them
+    (``focal_start_r``, ``focal_start_s``, pixels).
+    """
+    if config.wba.calibration == "known":
+        sources = ("known", "known")
+    else:
+        width, height = image_size
+        if config.focal_prior is not None:
+            focals, source = (config.focal_prior,) * 2, "focal_prior"
+        elif K_r is not None:
+            focals, source = (K_r[0, 0], K_s[0, 0]), "given"
+        elif searched_focal is not None:
+            focals, source = (searched_focal,) * 2, "search"
+        else:
+            focals, source = (size_prior_focal(width, height),) * 2, "size_prior"
+        sources = (source, source)
+        centre = image_centre(width, height)
+        unit = np.array([[1.0, 0.0, centre[0]], [0.0, 1.0, centre[1]], [0.0, 0.0, 1.0]])  # the image centre's K, f = 1
+        K_r, K_s = (with_focal(unit if K is None else np.asarray(K, np.float64), float(f))
+                    for K, f in ((K_r, focals[0]), (K_s, focals[1])))
+    flags = {"focal_source_r": sources[0], "focal_source_s": sources[1], "focal_start_r": float(K_r[0, 0]),
+             "focal_start_s": float(K_s[0, 0])}
+    return np.asarray(K_r, np.float64), np.asarray(K_s, np.float64), flags
+
+
+def _focal_is_given(K_r, config: PipelineConfig) -> bool:
+    """Whether the run's starting focal length is fixed by the caller (known K, a given K or ``focal_prior``)."""
+    return config.wba.calibration == "known" or K_r is not None or config.focal_prior is not None
+
+
 class HostInitialPose(NamedTuple):
-    """:func:`host_initial_pose`'s result: the initial pose, the run's flags, and why it failed (or None)."""
+    """:func:`host_initial_pose`'s result: the initial pose, the starting intrinsics, the run's flags, and why it
+    failed (or None)."""
 
     initial: InitialPose
+    K_r: np.ndarray
+    K_s: np.ndarray
     flags: dict
     failure_reason: str | None
 
 
-def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r: np.ndarray, K_s: np.ndarray,
-                      config: PipelineConfig) -> HostInitialPose:
+def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r: np.ndarray | None,
+                      K_s: np.ndarray | None, config: PipelineConfig) -> HostInitialPose:
     """The host backend's initial pose (module docstring); ``config.ransac`` a :class:`HostRansacConfig`.
 
     ``sparse`` are the flow backend's sparse matches (None where unused); the returned
-    ``sparse_inliers`` are padded as :func:`padded_sparse_matches` pads them.
+    ``sparse_inliers`` are padded as :func:`padded_sparse_matches` pads them. ``K_r``,
+    ``K_s`` may be None where the focal lengths are unknown (:func:`starting_intrinsics`).
     """
     ransac: HostRansacConfig = config.ransac
     rng = np.random.default_rng(config.seed)
@@ -120,25 +186,46 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
     count = len(points_r)
     flags = {"num_correspondences": count}
     sparse_inliers = np.zeros(0 if sparse is None else round_up(used_sparse, SPARSE_BUCKET), np.float32)
+    height, width = flow.confidence_r.shape
 
-    def result(T, success, num_inliers, reason):
+    def result(T, success, num_inliers, reason, F, K_start):
         initial = InitialPose(jnp.asarray(T, jnp.float32), jnp.asarray(success), jnp.asarray(count, jnp.int32),
-                              jnp.asarray(num_inliers, jnp.int32), jnp.asarray(sparse_inliers))
-        return HostInitialPose(initial, flags, reason)
+                              jnp.asarray(num_inliers, jnp.int32), jnp.asarray(sparse_inliers),
+                              jnp.asarray(F, jnp.float32))
+        return HostInitialPose(initial, *K_start[:2], {**flags, **K_start[2]}, reason)
 
     if count < config.min_correspondences:
-        return result(np.eye(4), False, 0, f"too few confident correspondences ({count} < {config.min_correspondences})")
-    estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=ransac.estimator)
-    T, inliers = estimate.T_0to1, estimate.inlier_mask
-    if estimate.success and ransac.polish_iterations > 0:
-        T, inliers = polish_relative_pose(T, points_r, points_s, K_r, K_s, ransac.threshold_px,
-                                          ransac.polish_iterations)
-    flags.update(ransac_method=estimate.method, ransac_fallback=bool(estimate.fallback_used),
-                 ransac_message=estimate.message, num_inliers=int(inliers.sum()))
-    if not estimate.success:
-        return result(np.eye(4), False, 0, f"RANSAC failed: {estimate.message}")
+        return result(np.eye(4), False, 0, f"too few confident correspondences ({count} < {config.min_correspondences})",
+                      np.zeros((3, 3)), starting_intrinsics(K_r, K_s, (width, height), config))
+    if _focal_is_given(K_r, config):
+        start = starting_intrinsics(K_r, K_s, (width, height), config)
+        estimate = estimate_relative_pose_opencv(points_r, points_s, start[0], start[1], config=ransac.estimator)
+        T, inliers, success, message = estimate.T_0to1, estimate.inlier_mask, estimate.success, estimate.message
+        method, fallback = estimate.method, bool(estimate.fallback_used)
+        if success and ransac.polish_iterations > 0:
+            T, inliers, _ = polish_relative_pose(T, points_r, points_s, start[0], start[1], ransac.threshold_px,
+                                                 ransac.polish_iterations)
+    else:
+        # the fundamental matrix's RANSAC gives Bougnoux's candidates; the search picks the focal length
+        fundamental = estimate_fundamental_opencv(points_r, points_s, ransac.estimator, seed=config.seed)
+        centre = image_centre(width, height)
+        bougnoux = (bougnoux_focals(fundamental.F, centre, centre, float(max(width, height))) if fundamental.success
+                    else ())
+        search = search_focal(points_r, points_s, centre, (width, height), ransac.estimator, ransac.polish_iterations,
+                              size_prior_focal(width, height), config.seed, bougnoux)
+        start = starting_intrinsics(K_r, K_s, (width, height), config,
+                                    search.focal if search.success and search.bracketed else None)
+        T, inliers, success, method, fallback = search.T_0to1, search.inlier_mask, search.success, search.method, False
+        message = "" if success else "no essential matrix at any searched focal length"
+        flags.update(bougnoux_focals=[f for f in bougnoux if np.isfinite(f)],
+                     fundamental_inliers=int(fundamental.inlier_mask.sum()))
+    flags.update(ransac_method=method, ransac_fallback=fallback, ransac_message=message,
+                 num_inliers=int(inliers.sum()))
+    if not success:
+        return result(np.eye(4), False, 0, f"RANSAC failed: {message}", np.zeros((3, 3)), start)
     sparse_inliers[:used_sparse] = inliers[count - used_sparse:]
-    return result(T, True, int(inliers.sum()), None)
+    F = fundamental_from_pose(*(jnp.asarray(a, jnp.float32) for a in (T, start[0], start[1])))
+    return result(T, True, int(inliers.sum()), None, F, start)
 
 
 def jax_initial_pose(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches, key: jax.Array,
@@ -165,5 +252,7 @@ def jax_initial_pose(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: Sp
     estimate = estimate_essential_ransac(points_r, points_s, K_r.astype(dtype), K_s.astype(dtype), key_ransac,
                                          weights=valid.astype(dtype), config=ransac)
     sparse_inliers = estimate.inlier_mask[points_r.shape[0] - num_sparse:] & (sparse_weights > 0)
-    return InitialPose(estimate.T_0to1.astype(dtype), estimate.success, jnp.sum(valid).astype(jnp.int32),
-                       jnp.asarray(estimate.num_inliers, jnp.int32), sparse_inliers.astype(dtype))
+    T = estimate.T_0to1.astype(dtype)
+    return InitialPose(T, estimate.success, jnp.sum(valid).astype(jnp.int32),
+                       jnp.asarray(estimate.num_inliers, jnp.int32), sparse_inliers.astype(dtype),
+                       fundamental_from_pose(T, K_r.astype(dtype), K_s.astype(dtype)))

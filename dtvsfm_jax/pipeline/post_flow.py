@@ -5,9 +5,9 @@ and the JAX backend (:func:`.initial_pose.jax_initial_pose`) only supply the ini
 and the RANSAC inlier flags of the sparse matches (an :class:`~.initial_pose.InitialPose`);
 :func:`refine_initial_pose` then runs, with static shapes (jit, vmap, sharding, grad):
 
-1. the mask ``m = [c >= gamma and epipolar inlier of the initial pose]`` of both views
-   (:mod:`.correspondences`) and the weights ``w = m c`` (zero backwards when
-   ``use_backward_flow`` is off);
+1. the mask ``m = [c >= gamma and epipolar inlier of the initial model]`` of both views
+   (:mod:`.correspondences`; the model's fundamental matrix ``InitialPose.F``) and the
+   weights ``w = m c`` (zero backwards when ``use_backward_flow`` is off);
 2. the sparse matches that are RANSAC inliers as extra WBA sites of both directions,
    with their weights (zero when ``use_sparse_matches`` is off);
 3. the WBA from both depth starts and the refinement rounds
@@ -38,7 +38,6 @@ from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatch
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.wba import PoseUncertainty
 from solvers.compilation import jit as solver_jit
-from solvers.lie import se3_inverse
 
 
 class PoseEstimate(NamedTuple):
@@ -50,7 +49,9 @@ class PoseEstimate(NamedTuple):
     the RANSAC sample, ``num_inliers`` the RANSAC's inliers among them, ``num_weighted``
     the pixels with a positive WBA weight; ``ransac_success`` the initial pose's own
     verdict; ``uncertainty`` the pose covariance of the last bundle adjustment
-    (:mod:`dtvsfm_jax.wba.covariance`); ``history`` one entry per bundle adjustment.
+    (:mod:`dtvsfm_jax.wba.covariance`); ``K_r``, ``K_s`` its intrinsics (estimated where the
+    focal lengths are unknown) and ``focal_observed`` ``(k,)`` whether the data, not the
+    focal prior, decided each focal length; ``history`` one entry per bundle adjustment.
     """
 
     T: jax.Array
@@ -66,15 +67,17 @@ class PoseEstimate(NamedTuple):
     ransac_success: jax.Array
     success: jax.Array
     uncertainty: PoseUncertainty
+    K_r: jax.Array
+    K_s: jax.Array
+    focal_observed: jax.Array
     history: RefinementHistory
 
 
-def confident_inlier_masks(flow: DenseFlow, T: jax.Array, K_r: jax.Array, K_s: jax.Array,
-                           config: PipelineConfig) -> tuple[jax.Array, jax.Array]:
-    """The masks ``m`` of both views ``(H, W)`` under the initial pose ``T`` (the backward one 0 if unused)."""
+def confident_inlier_masks(flow: DenseFlow, F: jax.Array, config: PipelineConfig) -> tuple[jax.Array, jax.Array]:
+    """The masks ``m`` of both views ``(H, W)`` under the initial model's ``F`` (the backward one 0 if unused)."""
     threshold = config.ransac.threshold_px
-    inliers_r = epipolar_inliers(flow.flow_r2s, T, K_r, K_s, threshold)
-    inliers_s = epipolar_inliers(flow.flow_s2r, se3_inverse(T), K_s, K_r, threshold)
+    inliers_r = epipolar_inliers(flow.flow_r2s, F, threshold)
+    inliers_s = epipolar_inliers(flow.flow_s2r, F.T, threshold)
     mask_r = confident_inlier_mask(flow.confidence_r, inliers_r, config.mask.gamma, config.mask.mode)
     mask_s = confident_inlier_mask(flow.confidence_s, inliers_s, config.mask.gamma, config.mask.mode)
     return mask_r, mask_s * float(config.use_backward_flow)
@@ -88,7 +91,7 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
     Args:
       flow: both flows ``(H, W, 2)`` and confidences ``(H, W)``.
       initial: the initial pose and the RANSAC inlier flags of ``sparse``.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics (the start where the focal lengths are unknown).
       sparse: ``(M,)`` sparse matches (zero-weight padding allowed; ``M`` may be 0).
       config: the pipeline configuration (static).
       depth_network: the depth network and the images, when ``config.refinement.depth``
@@ -97,7 +100,7 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
     dtype = flow.flow_r2s.dtype
     K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
     T0 = initial.T.astype(dtype)
-    mask_r, mask_s = confident_inlier_masks(flow, T0, K_r, K_s, config)
+    mask_r, mask_s = confident_inlier_masks(flow, initial.F.astype(dtype), config)
     weight_r, weight_s = mask_r * flow.confidence_r, mask_s * flow.confidence_s
     extra_weights = sparse.weights * initial.sparse_inliers * float(config.use_sparse_matches)
     forward = DirectionSites(flow.flow_r2s, weight_r, ExtraSites(sparse.points_r, sparse.points_s, extra_weights))
@@ -114,7 +117,8 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
         T_ransac=T0, mask_r=mask_r, mask_s=mask_s, num_correspondences=initial.num_correspondences,
         num_inliers=initial.num_inliers, num_weighted=num_weighted, parallax_ok=geometry.parallax_ok & success,
         ransac_success=initial.success, success=success,
-        uncertainty=geometry.uncertainty._replace(ok=geometry.uncertainty.ok & success), history=geometry.history)
+        uncertainty=geometry.uncertainty._replace(ok=geometry.uncertainty.ok & success), K_r=geometry.K_r,
+        K_s=geometry.K_s, focal_observed=geometry.focal_observed & success, history=geometry.history)
 
 
 #: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage).

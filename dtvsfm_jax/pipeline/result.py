@@ -20,8 +20,10 @@ import numpy as np
 from solvers import Status
 
 SCALE_CONVENTION = "unit_translation"
-#: The tangent coordinates of ``pose_covariance``, in order (:mod:`solvers.pose_and_extras`).
+#: The tangent coordinates of ``pose_covariance``, in order (:mod:`solvers.pose_and_extras`), then the log focal
+#: length(s) of :mod:`dtvsfm_jax.wba.calibration` by calibration mode.
 POSE_TANGENT = ("v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
+FOCAL_TANGENT = {"known": (), "shared_focal": ("log_focal",), "two_focals": ("log_focal_r", "log_focal_s")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +65,11 @@ class TwoViewResult:
       rotation_std_deg, translation_direction_std_deg: its standard deviations of the
         rotation and of the translation direction (degrees), or None.
       residual_std_px: ``sigma``, the residual standard deviation at weight one (pixels), or None.
+      K_r, K_s: ``(3, 3)`` the intrinsics of the result: as given where the calibration is
+        "known", else estimated (the start where the pair failed); None where a failed
+        pair had none.
+      calibration: the calibration mode (:data:`dtvsfm_jax.wba.calibration.CALIBRATIONS`).
+      focal_std_px: per unknown focal length its standard deviation (pixels), or None.
     """
 
     T_0to1: np.ndarray
@@ -85,6 +92,10 @@ class TwoViewResult:
     rotation_std_deg: float | None = None
     translation_direction_std_deg: float | None = None
     residual_std_px: float | None = None
+    K_r: np.ndarray | None = None
+    K_s: np.ndarray | None = None
+    calibration: str = "known"
+    focal_std_px: tuple[float, ...] | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -111,39 +122,56 @@ class TwoViewResult:
             "translation_direction_std_deg": self.translation_direction_std_deg,
             "residual_std_px": self.residual_std_px,
             "pose_covariance": None if self.pose_covariance is None else self.pose_covariance.tolist(),
-            "pose_covariance_tangent": list(POSE_TANGENT),
+            "pose_covariance_tangent": list(POSE_TANGENT + FOCAL_TANGENT[self.calibration]),
+            "calibration": self.calibration,
+            "K_r": None if self.K_r is None else self.K_r.tolist(),
+            "K_s": None if self.K_s is None else self.K_s.tolist(),
+            "focal_r": None if self.K_r is None else float(self.K_r[0, 0]),
+            "focal_s": None if self.K_s is None else float(self.K_s[0, 0]),
+            "focal_std_px": None if self.focal_std_px is None else list(self.focal_std_px),
         }
 
 
-def build_result(flow, flags: dict, timings_ms: dict, estimate=None, failure_reason: str | None = None) -> TwoViewResult:
+def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str, estimate=None,
+                 failure_reason: str | None = None) -> TwoViewResult:
     """The :class:`TwoViewResult` of a run, success or failure: the one place a result is built.
 
     Args:
       flow: the run's :class:`~dtvsfm_jax.flow.base.FlowPrediction`.
-      flags: what happened so far (RANSAC method, counts); the WBA's status and the
-        parallax flag are added from ``estimate``.
+      flags: what happened so far (RANSAC method, counts, the focal lengths' start); the
+        WBA's status, the parallax and covariance flags and ``focal_observed`` are added
+        from ``estimate``.
       timings_ms: wall time per stage.
+      K_r, K_s: the starting intrinsics (or None), the result's where it has no estimate.
+      calibration: the calibration mode.
       estimate: the host copy of a :class:`~dtvsfm_jax.pipeline.post_flow.PoseEstimate`,
         or None when the run stopped before the bundle adjustment.
       failure_reason: why no pose was estimated, or None.
     """
+    as_matrix = lambda K: None if K is None else np.asarray(K, np.float64)  # noqa: E731
     if estimate is not None:
         flags = {**flags, "num_inliers": int(estimate.num_inliers),
                  "wba_status": Status(int(estimate.history.status[-1])).name.lower(),
-                 "parallax_ok": bool(estimate.parallax_ok), "covariance_ok": bool(estimate.uncertainty.ok)}
+                 "parallax_ok": bool(estimate.parallax_ok), "covariance_ok": bool(estimate.uncertainty.ok),
+                 "focal_observed": [bool(b) for b in np.asarray(estimate.focal_observed)]}
     if failure_reason is not None:
         zeros = np.zeros(flow.shape, np.float32)
         return TwoViewResult(
             T_0to1=np.eye(4), depth_r=zeros, depth_s=zeros, confidence_r=flow.confidence_r,
             confidence_s=flow.confidence_s, mask_r=zeros, mask_s=zeros, flow_r2s=flow.flow_r2s,
             flow_s2r=flow.flow_s2r, T_ransac=np.eye(4), history=(), timings_ms=timings_ms, flags=flags,
-            failed=True, failure_reason=failure_reason)
+            failed=True, failure_reason=failure_reason, K_r=as_matrix(K_r), K_s=as_matrix(K_s),
+            calibration=calibration)
     history = tuple(IterationRecord(k, np.asarray(estimate.history.T[k], np.float64), float(estimate.history.cost[k]),
                                     Status(int(estimate.history.status[k])).name.lower())
                     for k in range(len(estimate.history.cost)))
     uncertainty = estimate.uncertainty
     defined = bool(uncertainty.ok)
     value = lambda a: float(a) if defined else None  # noqa: E731
+    K_r, K_s = as_matrix(estimate.K_r), as_matrix(estimate.K_s)
+    log_focal_std = np.asarray(uncertainty.log_focal_std, np.float64)
+    focal_indices = {"known": (), "shared_focal": (0,), "two_focals": (0, 1)}[calibration]
+    focals = (K_r[0, 0], K_s[0, 0])
     return TwoViewResult(
         T_0to1=np.asarray(estimate.T, np.float64), depth_r=np.asarray(estimate.depth_r),
         depth_s=np.asarray(estimate.depth_s), confidence_r=flow.confidence_r, confidence_s=flow.confidence_s,
@@ -153,4 +181,6 @@ def build_result(flow, flags: dict, timings_ms: dict, estimate=None, failure_rea
         pose_covariance=np.asarray(uncertainty.covariance, np.float64) if defined else None,
         rotation_std_deg=value(uncertainty.rotation_std_deg),
         translation_direction_std_deg=value(uncertainty.translation_direction_std_deg),
-        residual_std_px=value(np.sqrt(uncertainty.residual_variance)))
+        residual_std_px=value(np.sqrt(uncertainty.residual_variance)), K_r=K_r, K_s=K_s, calibration=calibration,
+        focal_std_px=tuple(float(focals[k] * log_focal_std[k]) for k in focal_indices) if defined and focal_indices
+        else None)

@@ -1,4 +1,4 @@
-"""The two-view pipeline: images and intrinsics in, relative pose and dense depth out.
+"""The two-view pipeline: images (and intrinsics, unless they are to be estimated) in, relative pose and dense depth out.
 
 Data flow of one pair (the paper's Fig. 2)::
 
@@ -14,6 +14,11 @@ Data flow of one pair (the paper's Fig. 2)::
 module. The RANSAC backends differ only in the initial pose (:mod:`.initial_pose`);
 everything after it is the one JAX function :func:`.post_flow.refine_initial_pose`, and
 the result is built by :func:`.result.build_result`.
+
+Intrinsics: with ``config.wba.calibration == "known"`` (the default) ``K_r`` and ``K_s``
+are required; with "shared_focal" or "two_focals" they are optional (the start of the
+estimate where given; :func:`.initial_pose.starting_intrinsics`) and the result carries
+the estimated ones.
 
 Stages timed (``TwoViewResult.timings_ms``): ``flow``; with the host backend ``ransac``
 (sample, estimate, polish) and ``wba_and_refinement`` (mask, WBA, refinement); with the
@@ -34,7 +39,8 @@ from dtvsfm_jax.depth.predict import load_depth_model, predict_depth, predict_so
 from dtvsfm_jax.flow.base import FlowBackend, make_flow_backend
 from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.config import PipelineConfig
-from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches
+from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches, starting_intrinsics
 from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow, failure_reason, refine_initial_pose_jit
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.pipeline.result import TwoViewResult, build_result
@@ -72,11 +78,21 @@ class TwoViewSfM:
         self.on_stage = on_stage
         self._depth_model_cache = None
 
-    def run(self, image_r, image_s, K_r, K_s) -> TwoViewResult:
-        """Estimate ``T_0to1`` and the depth of both views; see :class:`TwoViewResult`."""
+    def run(self, image_r, image_s, K_r=None, K_s=None) -> TwoViewResult:
+        """Estimate ``T_0to1`` and the depth of both views; see :class:`TwoViewResult`.
+
+        ``K_r``, ``K_s`` ``(3, 3)``: required where the calibration is known, else optional
+        (``K_s`` defaults to ``K_r``).
+        """
         config = self.config
+        calibration = config.wba.calibration
         image_r, image_s = check_image_pair(image_r, image_s)
-        K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
+        if K_r is None and calibration == "known":
+            raise InputError("the intrinsics are needed with calibration 'known' (or estimate the focal length: "
+                             "calibration 'shared_focal' or 'two_focals')")
+        K_s = K_r if K_s is None else K_s
+        if K_r is not None:
+            K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
         timer = _StageTimer(self.on_stage)
 
         with timer.stage("flow"):
@@ -84,7 +100,6 @@ class TwoViewSfM:
         flow = DenseFlow.of(prediction)
         sparse_matches = prediction.sparse if config.use_sparse_matches else None
         sparse = padded_sparse_matches(sparse_matches)
-        Kr, Ks = jnp.asarray(K_r, jnp.float32), jnp.asarray(K_s, jnp.float32)
         depth_network = None
         if config.refinement.depth == "network":
             model = self._depth_model()
@@ -93,26 +108,30 @@ class TwoViewSfM:
         if config.ransac_backend == "opencv":
             with timer.stage("ransac"):
                 host = host_initial_pose(flow, sparse_matches, K_r, K_s, config)
-            flags = host.flags
+            flags, K_r, K_s = host.flags, host.K_r, host.K_s
             if host.failure_reason is not None:
-                return self._finish(build_result(prediction, flags, timer.timings_ms, failure_reason=host.failure_reason))
+                return self._finish(build_result(prediction, flags, timer.timings_ms, K_r, K_s, calibration,
+                                                 failure_reason=host.failure_reason))
             with timer.stage("wba_and_refinement"):
-                estimate = jax.device_get(refine_initial_pose_jit(flow, host.initial, Kr, Ks, sparse, config=config,
-                                                                  depth_network=depth_network))
+                estimate = jax.device_get(refine_initial_pose_jit(
+                    flow, host.initial, jnp.asarray(K_r, jnp.float32), jnp.asarray(K_s, jnp.float32), sparse,
+                    config=config, depth_network=depth_network))
         else:
+            K_r, K_s, focal_flags = starting_intrinsics(K_r, K_s, (image_r.shape[1], image_r.shape[0]), config)
             with timer.stage("post_flow"):
-                estimate = jax.device_get(estimate_pose_from_flow(flow, Kr, Ks, sparse,
-                                                                  pair_keys(jax.random.key(config.seed), 1)[0],
-                                                                  config=config, depth_network=depth_network))
+                estimate = jax.device_get(estimate_pose_from_flow(
+                    flow, jnp.asarray(K_r, jnp.float32), jnp.asarray(K_s, jnp.float32), sparse,
+                    pair_keys(jax.random.key(config.seed), 1)[0], config=config, depth_network=depth_network))
             flags = {"num_correspondences": int(estimate.num_correspondences), "ransac_method": "jax",
-                     "ransac_fallback": False}
-        result = build_result(prediction, flags, timer.timings_ms, estimate, failure_reason(estimate, config))
+                     "ransac_fallback": False, **focal_flags}
+        result = build_result(prediction, flags, timer.timings_ms, K_r, K_s, calibration, estimate,
+                              failure_reason(estimate, config))
         if config.depth_source == "network" and not result.failed:
             with timer.stage("depth_network"):
                 model = self._depth_model()
                 result = dataclasses.replace(
-                    result, depth_r=predict_depth(model, image_r, image_s, K_r, K_s, result.T_0to1),
-                    depth_s=predict_source_depth(model, image_r, image_s, K_r, K_s, result.T_0to1),
+                    result, depth_r=predict_depth(model, image_r, image_s, result.K_r, result.K_s, result.T_0to1),
+                    depth_s=predict_source_depth(model, image_r, image_s, result.K_r, result.K_s, result.T_0to1),
                     timings_ms=timer.timings_ms)
         return self._finish(result)
 

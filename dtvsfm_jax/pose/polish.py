@@ -157,8 +157,9 @@ def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: flo
       iterations: Levenberg-Marquardt iterations (0 returns the pose unchanged).
 
     Returns:
-      ``(T (4, 4) float64, inliers (N,) bool)``: the polished pose, whose MSAC cost is
-      never higher than the start's, and the correspondences within ``threshold_px`` of it.
+      ``(T (4, 4) float64, inliers (N,) bool, cost)``: the polished pose, whose MSAC cost
+      ``sum_i min(d_i^2, tau^2)`` (``cost``, px^2) is never higher than the start's, and the
+      correspondences within ``threshold_px`` of it.
     """
     points_r, points_s = np.asarray(points_r, np.float32), np.asarray(points_s, np.float32)
     count = len(points_r)
@@ -174,4 +175,4 @@ def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: flo
         R, t, _ = _refine_jit(R, t, x_r, x_s, K_r, K_s, jnp.asarray(weights), threshold_px, iterations=iterations)
         T[:3, :3], T[:3, 3] = np.asarray(R, np.float64), np.asarray(t, np.float64)
     error_sq = np.asarray(sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s))[:count]
-    return T, error_sq < threshold_px ** 2
+    return T, error_sq < threshold_px ** 2, float(np.sum(np.minimum(error_sq, threshold_px ** 2)))

@@ -81,7 +81,8 @@ def with_focal(K, focal):
 
     Works on numpy or JAX arrays and returns the same kind.
     """
-    return K * (1.0 + _FOCAL_ENTRIES * (focal / K[0, 0] - 1.0))
+    entries = _FOCAL_ENTRIES.astype(K.dtype)
+    return K * (1.0 + entries * (focal / K[0, 0] - 1.0))
 
 
 def initial_log_focals(K_r: jnp.ndarray, K_s: jnp.ndarray, calibration: str) -> jnp.ndarray:

@@ -1,0 +1,166 @@
+"""Self-calibration: the pipeline with the intrinsics withheld (one focal length estimated) against known K.
+
+``python benchmarks/self_calibration.py --json PATH [--quick] [--scannet DIR] [--synthetic-pairs N]
+[--only synthetic|scannet]``
+
+Every pair runs twice in this process on the same flow (computed once per pair): with
+its known intrinsics (``calibration="known"``) and with them withheld
+(``calibration="shared_focal"``: the principal point at the image centre, the focal
+length started from the RANSAC's fundamental matrix by Bougnoux's formula, or the size
+prior 1.2 max(W, H) where that fails, and refined by the bundle adjustment). Reported per
+dataset and mode: AUC@5/10/20 (percent, SuperGlue's ``pose_auc``, failures at 180
+degrees), failures, the median post-flow time; for the withheld mode the median relative
+error of the final focal length and of its Bougnoux start against the true focal length
+(the mean of the true ``fx`` and ``fy`` of the evaluated images), and the pairs whose
+focal the flag ``focal_observed`` says the data did not decide.
+
+Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
+beside the repository; 15 pairs at 640x480, the classical flow, about 11 s a pair), and
+(b) synthetic pairs at 192x144 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from
+:data:`SYNTHETIC_SEED0`) with two flows: the true flow plus Gaussian noise of
+:data:`SYNTHETIC_NOISE_PX` (confidence 1 where the pixel is seen by the other view), and
+the classical flow. Timings are on whatever machine runs this.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dtvsfm_jax.data.pairs_file import read_pairs
+from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
+from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
+from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
+from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
+from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
+from dtvsfm_jax.pipeline.config import replace_fields
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
+#: Seeds of the synthetic pairs (disjoint from the other benchmarks' and the networks' training seeds).
+SYNTHETIC_SEED0 = 6_000_000
+SYNTHETIC_SIZE = (192, 144)
+SYNTHETIC_NOISE_PX = 0.5
+MODES = ("known", "shared_focal")
+
+
+def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
+    """The rendered pair's true flow plus ``N(0, SYNTHETIC_NOISE_PX^2)``, confidence its visibility."""
+    rng = np.random.default_rng(seed)
+    noisy = lambda flow: (flow + SYNTHETIC_NOISE_PX * rng.normal(size=flow.shape)).astype(np.float32)  # noqa: E731
+    return FlowPrediction(noisy(pair.flow_r2s), noisy(pair.flow_s2r), pair.valid_r.astype(np.float32),
+                          pair.valid_s.astype(np.float32))
+
+
+def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
+    """Both modes on every pair (module docstring)."""
+    pipelines = {mode: replace_fields(PipelineConfig(), {"wba.calibration": mode}) for mode in MODES}
+    rows = []
+    for sample, flow in zip(samples, flows):
+        true_focal = 0.5 * (sample.K_r[0, 0] + sample.K_r[1, 1])
+        row = {"name0": sample.name0, "name1": sample.name1, "true_focal": float(true_focal)}
+        for mode, config in pipelines.items():
+            K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
+            start = time.perf_counter()
+            result = TwoViewSfM(config, flow_backend=lambda image_r, image_s, flow=flow: flow).run(
+                sample.image_r, sample.image_s, *K)
+            entry = {"failed": result.failed, "post_flow_ms": 1000.0 * (time.perf_counter() - start)}  # flow given
+            if result.failed:
+                entry.update(rotation_error_deg=FAILED_ERROR_DEG, translation_error_deg=FAILED_ERROR_DEG,
+                             pose_error_deg=FAILED_ERROR_DEG)
+            else:
+                errors = pose_error(result.T_0to1, sample.T_0to1)
+                entry.update(rotation_error_deg=float(errors.rotation), translation_error_deg=float(errors.translation),
+                             pose_error_deg=float(errors.pose), rotation_std_deg=result.rotation_std_deg,
+                             translation_direction_std_deg=result.translation_direction_std_deg)
+            if mode != "known" and result.K_r is not None:
+                entry.update(focal=float(result.K_r[0, 0]), focal_error_rel=abs(result.K_r[0, 0] / true_focal - 1.0),
+                             focal_start=result.flags.get("focal_start_r"), focal_source=result.flags.get("focal_source_r"),
+                             focal_start_error_rel=abs(result.flags["focal_start_r"] / true_focal - 1.0)
+                             if "focal_start_r" in result.flags else None,
+                             focal_observed=result.flags.get("focal_observed"), focal_std_px=result.focal_std_px)
+            row[mode] = entry
+        rows.append(row)
+        print(f"{sample.name0}: " + ", ".join(
+            f"{mode} e {row[mode]['pose_error_deg']:.2f} deg" for mode in MODES)
+              + (f", focal {row['shared_focal'].get('focal', float('nan')):.1f} (true {true_focal:.1f}, start "
+                 f"{row['shared_focal'].get('focal_start') or float('nan'):.1f})"), file=sys.stderr)
+    return summarise(rows)
+
+
+def summarise(rows: list[dict]) -> dict:
+    summary = {"n_pairs": len(rows)}
+    for mode in MODES:
+        errors = [row[mode]["pose_error_deg"] for row in rows]
+        auc = 100.0 * pose_auc(errors)
+        summary[mode] = {"auc@5": float(auc[0]), "auc@10": float(auc[1]), "auc@20": float(auc[2]),
+                         "n_failed": sum(row[mode]["failed"] for row in rows),
+                         "median_post_flow_ms": float(np.median([row[mode]["post_flow_ms"] for row in rows]))}
+    withheld = [row["shared_focal"] for row in rows if "focal" in row["shared_focal"]]
+    final = [entry["focal_error_rel"] for entry in withheld if not entry["failed"]]
+    starts = [entry["focal_start_error_rel"] for entry in withheld if entry.get("focal_start_error_rel") is not None]
+    summary["shared_focal"].update(
+        median_focal_error_rel=float(np.median(final)) if final else None,
+        median_focal_start_error_rel=float(np.median(starts)) if starts else None,
+        n_focal_from_size_prior=sum(entry.get("focal_source") == "size_prior" for entry in withheld),
+        n_focal_not_observed=sum(entry.get("focal_observed") == [False] for entry in withheld))
+    summary["auc@20_known_minus_withheld"] = summary["known"]["auc@20"] - summary["shared_focal"]["auc@20"]
+    summary["per_pair"] = rows
+    return summary
+
+
+def scannet(folder: Path, limit: int | None) -> dict:
+    records = read_pairs(folder / "pairs_with_gt.txt")[:limit]
+    samples = list(iter_pair_samples(records, folder, resize=(640, 480)))
+    backend = make_flow_backend("classical")
+    flows = [backend(sample.image_r, sample.image_s) for sample in samples]
+    return run_pairs(samples, flows)
+
+
+def synthetic(count: int) -> dict:
+    pairs = [render_pair(SYNTHETIC_SEED0 + k, SceneConfig(width=SYNTHETIC_SIZE[0], height=SYNTHETIC_SIZE[1]))
+             for k in range(count)]
+    samples = [PairSample(f"synthetic_{k}_0", f"synthetic_{k}_1", pair.image_r, pair.image_s, pair.K, pair.K,
+                          pair.T_0to1) for k, pair in enumerate(pairs)]
+    backend = make_flow_backend("classical")
+    return {"true_flow_plus_noise": run_pairs(samples, [true_flow_with_noise(pair, SYNTHETIC_SEED0 + k)
+                                                        for k, pair in enumerate(pairs)]),
+            "classical_flow": run_pairs(samples, [backend(sample.image_r, sample.image_s) for sample in samples])}
+
+
+def _headline(part: dict) -> dict:
+    """The summary without the per-pair rows."""
+    return {key: value for key, value in part.items() if key != "per_pair"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", required=True, help="output JSON path")
+    parser.add_argument("--quick", action="store_true", help="3 synthetic pairs and 2 ScanNet pairs")
+    parser.add_argument("--synthetic-pairs", type=int, default=20)
+    parser.add_argument("--scannet", type=Path, default=DEFAULT_SCANNET, help="ScanNet sample folder")
+    parser.add_argument("--only", choices=("synthetic", "scannet"), help="run one of the two datasets")
+    args = parser.parse_args()
+    report = {"command": "python " + " ".join(sys.argv)}
+    if args.only != "scannet":
+        report["synthetic"] = synthetic(3 if args.quick else args.synthetic_pairs)
+    if args.only != "synthetic":
+        if (args.scannet / "pairs_with_gt.txt").is_file():
+            report["scannet"] = scannet(args.scannet, 2 if args.quick else None)
+        else:
+            print(f"no ScanNet sample at {args.scannet}: skipped", file=sys.stderr)
+    headline = {"scannet": _headline(report["scannet"])} if "scannet" in report else {}
+    if "synthetic" in report:
+        headline["synthetic"] = {name: _headline(part) for name, part in report["synthetic"].items()}
+    print(json.dumps(headline, indent=2))
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""The starting focal length of a pair by a one-dimensional search over the essential-matrix fit.
+
+For a candidate focal length ``f`` (square pixels, principal point ``c``), the essential
+matrix RANSAC at ``K(f)`` (:func:`dtvsfm_jax.pose.host_estimator.estimate_relative_pose_opencv`,
+OpenCV's generator seeded before each call) followed by the MSAC polish
+(:func:`dtvsfm_jax.pose.polish.polish_relative_pose`) gives a pose and its truncated cost
+``C(f) = sum_i min(d_i(f)^2, tau^2)`` over the correspondences (``d_i`` the Sampson
+distance in pixels). Only at the true ``f`` can one essential matrix explain every
+correct correspondence (the fundamental matrix has two more degrees of freedom, which
+the constraint ``sigma_1 = sigma_2`` of ``K^T F K`` removes), so ``C`` is least there; the
+search takes the ``f`` of least ``C`` over a geometric grid of :data:`SEARCH_POINTS` values
+spanning ``SEARCH_RANGE * max(W, H)`` (fields of view along the longer side from about
+20 to 103 degrees) and any extra candidates given inside that range (Bougnoux's estimates,
+:mod:`dtvsfm_jax.pose.focal_from_fundamental`), then the vertex of the parabola through
+``C(log f)`` at the best grid point and its neighbours (one more candidate; the grid's
+step is 8.4%). A least cost at either end of the grid brackets no minimum: the profile
+then says nothing about ``f`` (it falls on and on, towards a wide or a narrow field of
+view), and the search returns the ``fallback`` focal length (the size prior) with its
+pose instead, ``bracketed = False``.
+
+Why not Bougnoux's formula alone: it is exact for a noise-free ``F``, but on the dense
+flow of indoor scenes the fundamental-matrix RANSAC fits a poorly constrained ``F`` (a
+dominant plane leaves it nearly degenerate): on 7 pairs of the ScanNet sample
+(640x480, the classical flow) it gave no plausible focal length on one and was 8 to 140%
+off on the rest, while the pose errors of the essential matrices at the candidate focal
+lengths grow by several degrees for every 10% of focal error. The essential-matrix
+RANSAC at each candidate uses the five-point solver, which a plane does not defeat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
+from dtvsfm_jax.pose.polish import polish_relative_pose
+
+#: The searched focal lengths, in units of the longer image side.
+SEARCH_RANGE = (0.4, 2.8)
+SEARCH_POINTS = 25
+
+
+@dataclasses.dataclass(frozen=True)
+class FocalSearch:
+    """:func:`search_focal`'s result: the focal length of least cost, its polished pose and inliers, the profile.
+
+    ``success`` False where no candidate gave a pose (``T`` the identity, ``focal`` NaN);
+    ``bracketed`` False where the least cost lay at an end of the grid and the fallback
+    was returned; ``candidates`` and ``costs`` the searched focal lengths (pixels) and
+    their MSAC costs (``inf`` where the RANSAC failed).
+    """
+
+    focal: float
+    T_0to1: np.ndarray
+    inlier_mask: np.ndarray
+    success: bool
+    bracketed: bool
+    method: str
+    candidates: np.ndarray
+    costs: np.ndarray
+
+
+def search_focal(points_r, points_s, principal, image_size: tuple[int, int], config: EssentialEstimatorConfig,
+                 polish_iterations: int, fallback: float, seed: int = 0, extra_candidates=()) -> FocalSearch:
+    """The focal length of least MSAC cost (module docstring) for correspondences ``(N, 2)``.
+
+    ``principal`` the principal point ``(c_x, c_y)`` of both images; ``config`` the
+    essential-matrix estimator; ``polish_iterations`` of the MSAC polish at each candidate;
+    ``fallback`` the focal length (pixels) returned where no minimum is bracketed.
+    """
+    width, height = image_size
+    low, high = (bound * max(width, height) for bound in SEARCH_RANGE)
+    grid = np.geomspace(low, high, SEARCH_POINTS)
+    extra = [f for f in extra_candidates if np.isfinite(f) and low <= f <= high]
+    tried: dict[float, tuple] = {}
+
+    def evaluate(focal: float) -> float:
+        K = np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
+        cv2.setRNGSeed(int(seed))
+        estimate = estimate_relative_pose_opencv(points_r, points_s, K, K, config=config)
+        if not estimate.success:
+            tried[focal] = (np.inf, None, None, estimate.method)
+        else:
+            T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K, K, config.threshold_px,
+                                                    polish_iterations)
+            tried[focal] = (cost, T, inliers, estimate.method)
+        return tried[focal][0]
+
+    grid_costs = np.array([evaluate(float(f)) for f in grid])
+    for focal in extra:
+        evaluate(float(focal))
+    k = int(np.argmin(grid_costs))
+    bracketed = 0 < k < SEARCH_POINTS - 1
+    if bracketed and np.all(np.isfinite(grid_costs[k - 1:k + 2])):
+        y = grid_costs[k - 1:k + 2]
+        step = np.log(grid[1] / grid[0])  # uniform in log f
+        curvature = y[0] - 2.0 * y[1] + y[2]
+        if curvature > 0:
+            evaluate(float(grid[k] * np.exp(-step * (y[2] - y[0]) / (2.0 * curvature))))
+    if not bracketed:
+        evaluate(float(fallback))
+    candidates = np.array(sorted(tried))
+    costs = np.array([tried[f][0] for f in candidates])
+    best = float(candidates[np.argmin(costs)]) if bracketed else float(fallback)
+    cost, T, inliers, method = tried[best]
+    if not np.isfinite(cost):
+        return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed, method,
+                           candidates, costs)
+    return FocalSearch(best, T, inliers, True, bracketed, method, candidates, costs)

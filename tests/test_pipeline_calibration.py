@@ -1,0 +1,51 @@
+"""The pipeline with the intrinsics withheld: the fundamental-matrix start, the estimated K, the JAX backend."""
+
+import numpy as np
+import pytest
+
+from test_pipeline import NoisyGroundTruthFlow
+from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
+from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.metrics.pose import pose_error
+from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
+from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return render_pair(3, SceneConfig(width=96, height=72))
+
+
+def test_shared_focal_without_intrinsics_starts_from_the_search_and_recovers_the_focal(pair):
+    config = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal", "refinement.iterations": 1})
+    result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)
+    assert not result.failed and result.flags["fundamental_inliers"] > 0.9 * result.flags["num_correspondences"]
+    assert result.flags["focal_source_r"] == "search" and result.flags["focal_observed"] == [True]
+    focal = pair.K[0, 0]
+    assert abs(result.flags["focal_start_r"] / focal - 1.0) < 0.05  # the focal search's start
+    summary = result.to_json()
+    assert summary["calibration"] == "shared_focal" and summary["focal_r"] == summary["focal_s"]
+    assert abs(summary["focal_r"] / focal - 1.0) < 0.01
+    np.testing.assert_allclose(result.K_r[:2, 2], [(96 - 1) / 2, (72 - 1) / 2])  # the image centre
+    errors = pose_error(result.T_0to1, pair.T_0to1, sign_ambiguous=False)
+    assert errors.rotation < 0.2 and errors.translation < 1.0
+    assert np.asarray(summary["pose_covariance"]).shape == (7, 7) and summary["pose_covariance_tangent"][-1] == "log_focal"
+    assert 0.0 < summary["focal_std_px"][0] < 0.05 * focal
+
+
+def test_jax_backend_starts_from_the_focal_prior_and_two_focals_come_back(pair):
+    config = replace_fields(PipelineConfig(ransac=JAX_RANSAC), {"wba.calibration": "two_focals",
+                                                                "refinement.iterations": 0, "focal_prior": 100.0})
+    result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)
+    assert not result.failed and result.flags["focal_source_s"] == "focal_prior"
+    assert result.flags["focal_start_r"] == result.flags["focal_start_s"] == 100.0
+    for K in (result.K_r, result.K_s):
+        assert abs(K[0, 0] / pair.K[0, 0] - 1.0) < 0.03
+    assert np.asarray(result.pose_covariance).shape == (8, 8) and len(result.focal_std_px) == 2
+
+
+def test_known_calibration_needs_the_intrinsics_and_the_focal_prior_must_be_positive(pair):
+    with pytest.raises(InputError, match="intrinsics are needed"):
+        TwoViewSfM(PipelineConfig(), flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)
+    with pytest.raises(InputError, match="focal_prior must be positive"):
+        PipelineConfig(focal_prior=-5.0)
