@@ -165,7 +165,7 @@ def time_stages(pipeline: TwoViewSfM, depth_model, pair: Pair) -> tuple[dict, np
     host, times["ransac"] = _timed(host_initial_pose, flow, sparse_matches, pair.K_r, pair.K_s, config)
     if host.failure_reason is not None:
         return times, None
-    evidence, times["mask"] = _timed(_MASK, flow, host.initial, sparse, config=config)
+    evidence, times["mask"] = _timed(_MASK, flow, host.initial, K_r, K_s, sparse, config=config)
     first, times["wba"] = _timed(_WBA, host.initial.T, evidence.forward, evidence.backward, K_r, K_s, wba=config.wba,
                                  depth_start=config.wba_depth_start)
     geometry, times["refinement"] = _timed(_REFINEMENT, first, evidence.forward, evidence.backward, K_r, K_s,

@@ -6,20 +6,25 @@
 Every pair runs twice in this process on the same flow (computed once per pair): with
 its known intrinsics (``calibration="known"``) and with them withheld
 (``calibration="shared_focal"``: the principal point at the image centre, the focal
-length started from the RANSAC's fundamental matrix by Bougnoux's formula, or the size
-prior 1.2 max(W, H) where that fails, and refined by the bundle adjustment). Reported per
-dataset and mode: AUC@5/10/20 (percent, SuperGlue's ``pose_auc``, failures at 180
-degrees), failures, the median post-flow time; for the withheld mode the median relative
-error of the final focal length and of its Bougnoux start against the true focal length
-(the mean of the true ``fx`` and ``fy`` of the evaluated images), and the pairs whose
-focal the flag ``focal_observed`` says the data did not decide.
+length started by the focal search of :mod:`dtvsfm_jax.pipeline.initial_pose`, whose
+candidates include Bougnoux's focal lengths of the RANSAC's fundamental matrix, or the
+size prior 1.2 max(W, H) where the search brackets no minimum, and refined by the bundle
+adjustment). Reported per dataset and mode: AUC@5/10/20 (percent, SuperGlue's
+``pose_auc``, failures at 180 degrees), failures, the median time after the flow (the
+RANSAC, with the focal search where the focal is unknown, the WBA and the refinement;
+each mode runs the first pair once untimed first, so compilation is not timed); for the
+withheld mode the median relative error of the final focal length and of its start
+against the true focal length (the mean of the true ``fx`` and ``fy`` of the evaluated
+images), how many starts came from the size prior, and the pairs whose focal the flag
+``focal_observed`` says the data did not decide.
 
 Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
-beside the repository; 15 pairs at 640x480, the classical flow, about 11 s a pair), and
-(b) synthetic pairs at 192x144 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from
-:data:`SYNTHETIC_SEED0`) with two flows: the true flow plus Gaussian noise of
-:data:`SYNTHETIC_NOISE_PX` (confidence 1 where the pixel is seen by the other view), and
-the classical flow. Timings are on whatever machine runs this.
+beside the repository, skipped with a message where absent; 15 pairs at 640x480, the
+classical flow), and (b) synthetic pairs at 192x144
+(:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from :data:`SYNTHETIC_SEED0`) with
+two flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
+where the pixel is seen by the other view), and the classical flow. ``--quick``: 3
+synthetic pairs and the first 2 ScanNet pairs.
 """
 
 from __future__ import annotations
@@ -60,15 +65,21 @@ def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
 def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
     """Both modes on every pair (module docstring)."""
     pipelines = {mode: replace_fields(PipelineConfig(), {"wba.calibration": mode}) for mode in MODES}
+
+    def run(mode, sample, flow):
+        K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
+        return TwoViewSfM(pipelines[mode], flow_backend=lambda image_r, image_s: flow).run(sample.image_r,
+                                                                                            sample.image_s, *K)
+
+    for mode in MODES:  # compilation, untimed
+        run(mode, samples[0], flows[0])
     rows = []
     for sample, flow in zip(samples, flows):
         true_focal = 0.5 * (sample.K_r[0, 0] + sample.K_r[1, 1])
         row = {"name0": sample.name0, "name1": sample.name1, "true_focal": float(true_focal)}
-        for mode, config in pipelines.items():
-            K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
+        for mode in MODES:
             start = time.perf_counter()
-            result = TwoViewSfM(config, flow_backend=lambda image_r, image_s, flow=flow: flow).run(
-                sample.image_r, sample.image_s, *K)
+            result = run(mode, sample, flow)
             entry = {"failed": result.failed, "post_flow_ms": 1000.0 * (time.perf_counter() - start)}  # flow given
             if result.failed:
                 entry.update(rotation_error_deg=FAILED_ERROR_DEG, translation_error_deg=FAILED_ERROR_DEG,
@@ -142,7 +153,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", required=True, help="output JSON path")
     parser.add_argument("--quick", action="store_true", help="3 synthetic pairs and 2 ScanNet pairs")
-    parser.add_argument("--synthetic-pairs", type=int, default=20)
+    parser.add_argument("--synthetic-pairs", type=int, default=20, help="synthetic pairs without --quick")
     parser.add_argument("--scannet", type=Path, default=DEFAULT_SCANNET, help="ScanNet sample folder")
     parser.add_argument("--only", choices=("synthetic", "scannet"), help="run one of the two datasets")
     args = parser.parse_args()

@@ -13,9 +13,11 @@ from dtvsfm_jax.cli.pipeline_options import add_pipeline_arguments, config_from_
 from dtvsfm_jax.data.images import write_image
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
+import dtvsfm_jax.pipeline.two_view as two_view
 from dtvsfm_jax.pipeline import PipelineConfig
 from dtvsfm_jax.pipeline.config import JAX_RANSAC
 from dtvsfm_jax.result_writer import read_ply_vertices
+from test_pipeline import NoisyGroundTruthFlow
 
 
 @pytest.fixture(scope="module")
@@ -69,23 +71,49 @@ def test_run_writes_every_output_without_nan(pair_files, tmp_path, capsys):
     assert "dtvsfm: flow" in capsys.readouterr().err  # the progress display
 
 
-def test_run_without_intrinsics_estimates_one_focal_and_writes_K(pair_files, tmp_path, capsys):
-    folder, pair, _ = pair_files
+def test_run_without_intrinsics_estimates_one_focal_and_writes_K(tmp_path, capsys, monkeypatch):
+    """No --intrinsics: shared focal, K_r = K_s in pose.json, the focal within 1% of the truth (flow: the true
+    flow plus noise, so that the test checks the command, not the classical flow's accuracy)."""
+    pair = render_pair(5, SceneConfig(width=64, height=48))
+    write_image(tmp_path / "a.png", pair.image_r)
+    write_image(tmp_path / "b.png", pair.image_s)
+    monkeypatch.setattr(two_view, "make_flow_backend", lambda name: NoisyGroundTruthFlow(pair))
     out = tmp_path / "out"
-    status = main(["run", str(folder / "a.png"), str(folder / "b.png"), "--out", str(out), "--refinement-iterations", "0"])
+    status = main(["run", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(out),
+                   "--refinement-iterations", "0"])
     assert status == 0
     summary = json.loads((out / "pose.json").read_text())
     assert summary["calibration"] == "shared_focal" and any("no --intrinsics" in note for note in summary["notes"])
     K_r, K_s = np.asarray(summary["K_r"]), np.asarray(summary["K_s"])
     np.testing.assert_allclose(K_r, K_s)
-    np.testing.assert_allclose(K_r[:2, 2], [(96 - 1) / 2, (72 - 1) / 2])  # the image centre
-    assert summary["focal_r"] == K_r[0, 0] == K_r[1, 1] and 0.25 * 96 < summary["focal_r"] < 4 * 96
-    assert summary["flags"]["focal_source_r"] == "search" and len(summary["focal_std_px"]) == 1
-    assert np.asarray(summary["pose_covariance"]).shape == (7, 7)
-    assert (out / "points_r.ply").exists() and "estimated K_r" in capsys.readouterr().out
-    assert main(["run", str(folder / "a.png"), str(folder / "b.png"), "--calibration", "known",
-                 "--out", str(tmp_path / "x")]) == 2
-    assert "--calibration known needs --intrinsics" in _error_line(capsys)
+    np.testing.assert_allclose(K_r[:2, 2], [(64 - 1) / 2, (48 - 1) / 2])  # the image centre
+    assert summary["focal_r"] == K_r[0, 0] == K_r[1, 1]
+    assert summary["focal_r"] == pytest.approx(pair.K[0, 0], rel=0.01)
+    assert summary["flags"]["focal_source_r"] == "search" and summary["flags"]["focal_observed"] == [True]
+    assert len(summary["focal_std_px"]) == 1 and np.asarray(summary["pose_covariance"]).shape == (7, 7)
+    rotation_error = np.rad2deg(np.linalg.norm(cv2.Rodrigues(np.asarray(summary["R"]) @ pair.T_0to1[:3, :3].T)[0]))
+    assert rotation_error < 0.3
+    vertices = read_ply_vertices(out / "points_r.ply")  # back-projected with the estimated K
+    depth = np.load(out / "depth_r.npy")
+    v, u = np.nonzero(depth > 0)
+    np.testing.assert_allclose(vertices["x"], (u - K_r[0, 2]) / K_r[0, 0] * depth[v, u], rtol=1e-4, atol=1e-6)
+    assert "estimated K_r" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--calibration", "known"], "--calibration known needs --intrinsics"),
+    (["--intrinsics1", "80", "80", "47.5", "35.5"], "--intrinsics1 needs --intrinsics"),
+    (["--focal-prior", "0"], "--focal-prior must be a positive focal length in pixels, got 0.0"),
+    (["--focal-prior", "-50"], "--focal-prior must be a positive focal length in pixels, got -50.0"),
+    (["--focal-prior", "nan"], "--focal-prior must be a positive focal length in pixels, got nan"),
+    (["--intrinsics", "80", "80", "47.5", "35.5", "--focal-prior", "90"],
+     "--focal-prior applies only to --calibration shared_focal or two_focals"),
+])
+def test_calibration_options_refuse_bad_input_in_one_line(pair_files, tmp_path, capsys, arguments, message):
+    folder, _, _ = pair_files
+    status = main(["run", str(folder / "a.png"), str(folder / "b.png"), "--out", str(tmp_path / "x"), *arguments])
+    assert status == 2 and message in _error_line(capsys)
+    assert not (tmp_path / "x" / "pose.json").exists()
 
 
 def test_run_resizes_a_second_image_of_another_size(pair_files, tmp_path, capsys):

@@ -20,7 +20,6 @@ from dtvsfm_jax.pipeline.config import (JAX_RANSAC, HostRansacConfig, MaskConfig
 from dtvsfm_jax.pipeline.bundle_refinement import first_bundle_adjustment, refinement_rounds
 from dtvsfm_jax.pipeline.correspondences import (cell_index, confident_inlier_mask, epipolar_inliers,
                                                  sample_grid_correspondences, sample_grid_jax)
-from dtvsfm_jax.pose.essential import fundamental_from_pose
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches
 from dtvsfm_jax.pipeline.post_flow import refine_initial_pose_jit, weighted_evidence
@@ -81,19 +80,16 @@ def test_grid_sample_covers_every_cell_and_respects_quantile():
 def test_epipolar_inliers_accept_true_flow_and_reject_perturbed(pair):
     T = jnp.asarray(pair.T_0to1, jnp.float32)
     K = jnp.asarray(pair.K, jnp.float32)
-    F = fundamental_from_pose(T, K, K)
-    inliers = np.asarray(epipolar_inliers(jnp.asarray(pair.flow_r2s), F, 1.0))
+    inliers = np.asarray(epipolar_inliers(jnp.asarray(pair.flow_r2s), T, K, K, 1.0))
     assert inliers[pair.valid_r].mean() > 0.999
     # Move the targets perpendicular to nothing in particular: 4 px in y breaks most.
     perturbed = pair.flow_r2s + np.array([0.0, 4.0], np.float32)
-    assert np.asarray(epipolar_inliers(jnp.asarray(perturbed), F, 1.0))[pair.valid_r].mean() < 0.5
-    backward = np.asarray(epipolar_inliers(jnp.asarray(pair.flow_s2r), F.T, 1.0))
+    assert np.asarray(epipolar_inliers(jnp.asarray(perturbed), T, K, K, 1.0))[pair.valid_r].mean() < 0.5
+    backward = np.asarray(epipolar_inliers(jnp.asarray(pair.flow_s2r), se3_inverse(T), K, K, 1.0))
     assert backward[pair.valid_s].mean() > 0.999
-    np.testing.assert_array_equal(backward, epipolar_inliers(jnp.asarray(pair.flow_s2r),
-                                                             fundamental_from_pose(se3_inverse(T), K, K), 1.0))
     nan_flow = pair.flow_r2s.copy()
     nan_flow[0, 0] = np.nan
-    assert not bool(epipolar_inliers(jnp.asarray(nan_flow), F, 1.0)[0, 0])
+    assert not bool(epipolar_inliers(jnp.asarray(nan_flow), T, K, K, 1.0)[0, 0])
 
 
 def test_mask_is_confident_and_inlier():
@@ -141,8 +137,8 @@ def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_funct
     sparse = padded_sparse_matches(None)
     K = jnp.asarray(pair.K, jnp.float32)
     initial = host_initial_pose(flow, None, pair.K, pair.K, config).initial
-    whole = refine_initial_pose_jit(flow, initial, sparse, config=config)
-    evidence = solver_jit(weighted_evidence, static_argnames="config")(flow, initial, sparse, config=config)
+    whole = refine_initial_pose_jit(flow, initial, K, K, sparse, config=config)
+    evidence = solver_jit(weighted_evidence, static_argnames="config")(flow, initial, K, K, sparse, config=config)
     first = solver_jit(first_bundle_adjustment, static_argnames=("wba", "depth_start"))(
         initial.T, evidence.forward, evidence.backward, K, K, wba=config.wba, depth_start=config.wba_depth_start)
     split = solver_jit(refinement_rounds, static_argnames=("refinement", "wba"))(

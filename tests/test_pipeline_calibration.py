@@ -47,5 +47,10 @@ def test_jax_backend_starts_from_the_focal_prior_and_two_focals_come_back(pair):
 def test_known_calibration_needs_the_intrinsics_and_the_focal_prior_must_be_positive(pair):
     with pytest.raises(InputError, match="intrinsics are needed"):
         TwoViewSfM(PipelineConfig(), flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)
-    with pytest.raises(InputError, match="focal_prior must be positive"):
-        PipelineConfig(focal_prior=-5.0)
+    with pytest.raises(InputError, match="focal_prior must be a positive focal length"):
+        replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal", "focal_prior": -5.0})
+    with pytest.raises(InputError, match="focal_prior applies only where the focal length is unknown"):
+        PipelineConfig(focal_prior=500.0)
+    with pytest.raises(InputError, match="K_s is given without K_r"):
+        TwoViewSfM(replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal"}),
+                   flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s, None, pair.K)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import math
 import sys
 from typing import Any
 
@@ -115,6 +116,11 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
             raise InputError(f"{option.flag} applies to the {' and '.join(option.paths)} RANSAC backend, "
                              f"not to --ransac-backend {backend}")
         changes[path] = value
+    focal_prior = changes.get("focal_prior")
+    if focal_prior is not None and not (math.isfinite(focal_prior) and focal_prior > 0):
+        raise InputError(f"--focal-prior must be a positive focal length in pixels, got {focal_prior}")
+    if focal_prior is not None and changes.get("wba.calibration", "known") == "known":
+        raise InputError("--focal-prior applies only to --calibration shared_focal or two_focals")
     return replace_fields(PipelineConfig(ransac=RANSAC_BACKENDS[backend]), changes)
 
 

@@ -24,6 +24,7 @@ path (the command line's options are such paths, :mod:`dtvsfm_jax.cli.pipeline_o
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Mapping
 
 from dtvsfm_jax.errors import InputError
@@ -175,7 +176,7 @@ class PipelineConfig:
       focal_prior: where ``wba.calibration`` makes the focal length unknown, the focal
         length (pixels of the images as given to the pipeline) to start from and centre
         the weak focal prior on; None: the given intrinsics', or else estimated from the
-        RANSAC's fundamental matrix (:mod:`.initial_pose`). Unused where K is known.
+        correspondences (:mod:`.initial_pose`). An error where K is known.
     """
 
     flow_backend: str = "classical"
@@ -203,7 +204,11 @@ class PipelineConfig:
             (self.depth_source in DEPTH_SOURCES,
              f"depth_source must be one of {DEPTH_SOURCES}, got {self.depth_source!r}"),
             (self.min_correspondences >= 8, "min_correspondences must be at least 8"),
-            (self.focal_prior is None or self.focal_prior > 0, f"focal_prior must be positive, got {self.focal_prior}"),
+            (self.focal_prior is None or (math.isfinite(self.focal_prior) and self.focal_prior > 0),
+             f"focal_prior must be a positive focal length in pixels, got {self.focal_prior}"),
+            (self.focal_prior is None or self.wba.calibration != "known",
+             "focal_prior applies only where the focal length is unknown (wba.calibration 'shared_focal' or "
+             "'two_focals')"),
         ])
 
     @property

@@ -1,11 +1,9 @@
 """Correspondences from dense flow: the grid sample for RANSAC, and the dense mask.
 
 The paper's mask (Sec. III-B) keeps a pixel when its confidence is at least ``gamma``
-*and* it is an inlier of the RANSAC model, the essential matrix (as the fundamental matrix
-``F = K_s^{-T} E K_r^{-1}`` in pixels) or, where the focal lengths are unknown, the
-fundamental matrix of the RANSAC itself::
+*and* it is an inlier of the RANSAC essential matrix::
 
-    m(p) = [c(p) >= gamma] * [d_sampson(p, p + Y(p); F)^2 < tau^2]
+    m(p) = [c(p) >= gamma] * [d_sampson(p, p + Y(p); E)^2 < tau^2]
 
 RANSAC itself runs on a sample drawn from a ``rows x cols`` grid of cells
 (:class:`~dtvsfm_jax.pipeline.config.SampleConfig`): in each cell, among the pixels with
@@ -29,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtvsfm_jax.pose.essential import sampson_error_px
+from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px
 from dtvsfm_jax.geometry import in_image, pixel_grid
 from dtvsfm_jax.pipeline.config import MASK_MODES, SampleConfig
 
@@ -92,20 +90,20 @@ def sample_grid_correspondences(flow: np.ndarray, confidence: np.ndarray, gamma:
 
 
 @partial(jax.jit, static_argnames="threshold_px")
-def epipolar_inliers(flow_r2s: jnp.ndarray, F: jnp.ndarray, threshold_px: float) -> jnp.ndarray:
+def epipolar_inliers(flow_r2s: jnp.ndarray, T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray,
+                     threshold_px: float) -> jnp.ndarray:
     """``(H, W)`` bool: the correspondence ``(p, p + Y(p))`` has Sampson distance < threshold.
 
-    ``F`` ``(3, 3)`` is the fundamental matrix in pixels, ``[p + Y; 1]^T F [p; 1] = 0``
-    (:func:`dtvsfm_jax.pose.essential.fundamental_from_pose` of a pose and intrinsics, or a
-    RANSAC's ``F``); for the backward flow pass ``F^T``. Non-finite flow is never an inlier.
+    ``T`` maps reference to source; for the backward flow pass ``T^{-1}`` and swap the
+    intrinsics. Non-finite flow is never an inlier.
     """
     height, width = flow_r2s.shape[:2]
     grid = pixel_grid(height, width, flow_r2s.dtype).reshape(-1, 2)
     finite = jnp.all(jnp.isfinite(flow_r2s), axis=-1).reshape(-1)
     targets = grid + jnp.where(finite[:, None], flow_r2s.reshape(-1, 2), 0.0)
-    homogeneous = lambda pixels: jnp.concatenate([pixels, jnp.ones_like(pixels[:, :1])], axis=1)  # noqa: E731
-    identity = jnp.eye(3, dtype=flow_r2s.dtype)
-    error_sq = sampson_error_px(F.astype(flow_r2s.dtype), homogeneous(grid), homogeneous(targets), identity, identity)
+    T = T.astype(flow_r2s.dtype)
+    E = essential_from_pose(T[:3, :3], T[:3, 3])
+    error_sq = sampson_error_px(E, normalise_pixels(K_r, grid), normalise_pixels(K_s, targets), K_r, K_s)
     return ((error_sq < threshold_px**2) & finite).reshape(height, width)
 
 

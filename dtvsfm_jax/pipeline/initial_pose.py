@@ -5,8 +5,7 @@ Both draw the grid sample of confident correspondences (both directions unless
 matches (unless ``use_sparse_matches`` is off), estimate the relative pose on them and
 polish it on their MSAC cost. They return an :class:`InitialPose`: the pose, whether it
 succeeded, the sample's size, the inlier count, the inlier flags of the sparse matches
-(which :func:`.post_flow.refine_initial_pose` keeps as extra WBA sites) and the
-fundamental matrix of the initial model (the mask's).
+(which :func:`.post_flow.refine_initial_pose` keeps as extra WBA sites).
 
 * :func:`host_initial_pose`: numpy on the host; OpenCV's or poselib's estimator
   (:mod:`dtvsfm_jax.pose.host_estimator`), then :func:`dtvsfm_jax.pose.polish.polish_relative_pose`.
@@ -22,8 +21,8 @@ with ``config.seed``), takes Bougnoux's focal lengths from it
 (:mod:`dtvsfm_jax.pose.focal_from_fundamental`) as candidates beside a geometric grid,
 and starts from the candidate whose essential-matrix RANSAC and MSAC polish fit the
 correspondences best (:mod:`dtvsfm_jax.pose.focal_search`), with that pose, or from the
-size prior where the search brackets no minimum; the mask is that pose's
-(:func:`starting_intrinsics`). With a focal length given it runs as with
+size prior where the search brackets no minimum (:func:`starting_intrinsics`); the
+mask is that pose's at that focal length. With a focal length given it runs as with
 known intrinsics, at that focal length. The JAX backend has no focal search: its
 starting focal length is the given one or the size prior 1.2 max(W, H), where it runs its
 essential-matrix RANSAC and polish. The bundle adjustment then refines the focal lengths
@@ -46,12 +45,10 @@ from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences
 from dtvsfm_jax.pipeline.config import HostRansacConfig, PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import sample_grid_correspondences, sample_grid_jax
-from dtvsfm_jax.pose.essential import fundamental_from_pose
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
 from dtvsfm_jax.pose.focal_search import search_focal
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
-from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
-from dtvsfm_jax.pose.polish import polish_relative_pose
+from dtvsfm_jax.pose.polish import estimate_and_polish
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
 from dtvsfm_jax.wba.calibration import with_focal
 
@@ -87,9 +84,7 @@ class InitialPose(NamedTuple):
 
     ``T`` (4, 4) with ``||t|| = 1``; ``success`` the estimator's verdict;
     ``num_correspondences`` the usable entries of its sample; ``num_inliers`` its inliers;
-    ``sparse_inliers`` ``(M,)`` float, 1 where a sparse match is an inlier of ``T``;
-    ``F`` ``(3, 3)`` the fundamental matrix of the model in pixels (``x_s^T F x_r = 0``),
-    whose inliers the mask keeps.
+    ``sparse_inliers`` ``(M,)`` float, 1 where a sparse match is an inlier of ``T``.
     """
 
     T: jax.Array
@@ -97,7 +92,6 @@ class InitialPose(NamedTuple):
     num_correspondences: jax.Array
     num_inliers: jax.Array
     sparse_inliers: jax.Array
-    F: jax.Array
 
 
 def padded_sparse_matches(sparse: SparseCorrespondences | None) -> SparseMatches:
@@ -188,23 +182,21 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
     sparse_inliers = np.zeros(0 if sparse is None else round_up(used_sparse, SPARSE_BUCKET), np.float32)
     height, width = flow.confidence_r.shape
 
-    def result(T, success, num_inliers, reason, F, K_start):
+    def result(T, success, num_inliers, reason, K_start):
         initial = InitialPose(jnp.asarray(T, jnp.float32), jnp.asarray(success), jnp.asarray(count, jnp.int32),
-                              jnp.asarray(num_inliers, jnp.int32), jnp.asarray(sparse_inliers),
-                              jnp.asarray(F, jnp.float32))
+                              jnp.asarray(num_inliers, jnp.int32), jnp.asarray(sparse_inliers))
         return HostInitialPose(initial, *K_start[:2], {**flags, **K_start[2]}, reason)
 
     if count < config.min_correspondences:
         return result(np.eye(4), False, 0, f"too few confident correspondences ({count} < {config.min_correspondences})",
-                      np.zeros((3, 3)), starting_intrinsics(K_r, K_s, (width, height), config))
+                      starting_intrinsics(K_r, K_s, (width, height), config))
     if _focal_is_given(K_r, config):
         start = starting_intrinsics(K_r, K_s, (width, height), config)
-        estimate = estimate_relative_pose_opencv(points_r, points_s, start[0], start[1], config=ransac.estimator)
-        T, inliers, success, message = estimate.T_0to1, estimate.inlier_mask, estimate.success, estimate.message
+        polished = estimate_and_polish(points_r, points_s, start[0], start[1], ransac.estimator,
+                                       ransac.polish_iterations)
+        estimate = polished.estimate
+        T, inliers, success, message = polished.T, polished.inliers, estimate.success, estimate.message
         method, fallback = estimate.method, bool(estimate.fallback_used)
-        if success and ransac.polish_iterations > 0:
-            T, inliers, _ = polish_relative_pose(T, points_r, points_s, start[0], start[1], ransac.threshold_px,
-                                                 ransac.polish_iterations)
     else:
         # the fundamental matrix's RANSAC gives Bougnoux's candidates; the search picks the focal length
         fundamental = estimate_fundamental_opencv(points_r, points_s, ransac.estimator, seed=config.seed)
@@ -222,10 +214,9 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
     flags.update(ransac_method=method, ransac_fallback=fallback, ransac_message=message,
                  num_inliers=int(inliers.sum()))
     if not success:
-        return result(np.eye(4), False, 0, f"RANSAC failed: {message}", np.zeros((3, 3)), start)
+        return result(np.eye(4), False, 0, f"RANSAC failed: {message}", start)
     sparse_inliers[:used_sparse] = inliers[count - used_sparse:]
-    F = fundamental_from_pose(*(jnp.asarray(a, jnp.float32) for a in (T, start[0], start[1])))
-    return result(T, True, int(inliers.sum()), None, F, start)
+    return result(T, True, int(inliers.sum()), None, start)
 
 
 def jax_initial_pose(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches, key: jax.Array,
@@ -254,5 +245,4 @@ def jax_initial_pose(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: Sp
     sparse_inliers = estimate.inlier_mask[points_r.shape[0] - num_sparse:] & (sparse_weights > 0)
     T = estimate.T_0to1.astype(dtype)
     return InitialPose(T, estimate.success, jnp.sum(valid).astype(jnp.int32),
-                       jnp.asarray(estimate.num_inliers, jnp.int32), sparse_inliers.astype(dtype),
-                       fundamental_from_pose(T, K_r.astype(dtype), K_s.astype(dtype)))
+                       jnp.asarray(estimate.num_inliers, jnp.int32), sparse_inliers.astype(dtype))

@@ -5,9 +5,9 @@ and the JAX backend (:func:`.initial_pose.jax_initial_pose`) only supply the ini
 and the RANSAC inlier flags of the sparse matches (an :class:`~.initial_pose.InitialPose`);
 :func:`refine_initial_pose` then runs, with static shapes (jit, vmap, sharding, grad):
 
-1. the mask ``m = [c >= gamma and epipolar inlier of the initial model]`` of both views
-   (:mod:`.correspondences`; the model's fundamental matrix ``InitialPose.F``) and the
-   weights ``w = m c`` (zero backwards when ``use_backward_flow`` is off);
+1. the mask ``m = [c >= gamma and epipolar inlier of the initial pose]`` of both views
+   (:mod:`.correspondences`; at the starting intrinsics where the focal lengths are
+   unknown) and the weights ``w = m c`` (zero backwards when ``use_backward_flow`` is off);
 2. the sparse matches that are RANSAC inliers as extra WBA sites of both directions,
    with their weights (zero when ``use_sparse_matches`` is off); steps 1 and 2 are
    :func:`weighted_evidence`;
@@ -39,6 +39,7 @@ from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatch
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.wba import PoseUncertainty
 from solvers.compilation import jit as solver_jit
+from solvers.lie import se3_inverse
 
 
 class PoseEstimate(NamedTuple):
@@ -74,11 +75,12 @@ class PoseEstimate(NamedTuple):
     history: RefinementHistory
 
 
-def confident_inlier_masks(flow: DenseFlow, F: jax.Array, config: PipelineConfig) -> tuple[jax.Array, jax.Array]:
-    """The masks ``m`` of both views ``(H, W)`` under the initial model's ``F`` (the backward one 0 if unused)."""
+def confident_inlier_masks(flow: DenseFlow, T: jax.Array, K_r: jax.Array, K_s: jax.Array,
+                           config: PipelineConfig) -> tuple[jax.Array, jax.Array]:
+    """The masks ``m`` of both views ``(H, W)`` under the initial pose ``T`` (the backward one 0 if unused)."""
     threshold = config.ransac.threshold_px
-    inliers_r = epipolar_inliers(flow.flow_r2s, F, threshold)
-    inliers_s = epipolar_inliers(flow.flow_s2r, F.T, threshold)
+    inliers_r = epipolar_inliers(flow.flow_r2s, T, K_r, K_s, threshold)
+    inliers_s = epipolar_inliers(flow.flow_s2r, se3_inverse(T), K_s, K_r, threshold)
     mask_r = confident_inlier_mask(flow.confidence_r, inliers_r, config.mask.gamma, config.mask.mode)
     mask_s = confident_inlier_mask(flow.confidence_s, inliers_s, config.mask.gamma, config.mask.mode)
     return mask_r, mask_s * float(config.use_backward_flow)
@@ -97,11 +99,12 @@ class WeightedEvidence(NamedTuple):
     backward: DirectionSites
 
 
-def weighted_evidence(flow: DenseFlow, initial: InitialPose, sparse: SparseMatches,
+def weighted_evidence(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches,
                       config: PipelineConfig) -> WeightedEvidence:
     """Steps 1 and 2 of the module docstring: the masks, the weights and the extra sites of both directions."""
     dtype = flow.flow_r2s.dtype
-    mask_r, mask_s = confident_inlier_masks(flow, initial.F.astype(dtype), config)
+    K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
+    mask_r, mask_s = confident_inlier_masks(flow, initial.T.astype(dtype), K_r, K_s, config)
     weight_r, weight_s = mask_r * flow.confidence_r, mask_s * flow.confidence_s
     extra_weights = sparse.weights * initial.sparse_inliers * float(config.use_sparse_matches)
     forward = DirectionSites(flow.flow_r2s, weight_r, ExtraSites(sparse.points_r, sparse.points_s, extra_weights))
@@ -129,7 +132,7 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
     dtype = flow.flow_r2s.dtype
     K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)
     T0 = initial.T.astype(dtype)
-    evidence = weighted_evidence(flow, initial, sparse, config)
+    evidence = weighted_evidence(flow, initial, K_r, K_s, sparse, config)
     geometry = bundle_adjust_and_refine(T0, evidence.forward, evidence.backward, K_r, K_s,
                                         refinement=config.refinement, wba=config.wba,
                                         depth_start=config.wba_depth_start, depth_network=depth_network)

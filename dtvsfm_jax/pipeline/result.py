@@ -17,6 +17,7 @@ import dataclasses
 
 import numpy as np
 
+from dtvsfm_jax.wba.calibration import num_focals
 from solvers import Status
 
 SCALE_CONVENTION = "unit_translation"
@@ -170,8 +171,7 @@ def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str
     value = lambda a: float(a) if defined else None  # noqa: E731
     K_r, K_s = as_matrix(estimate.K_r), as_matrix(estimate.K_s)
     log_focal_std = np.asarray(uncertainty.log_focal_std, np.float64)
-    focal_indices = {"known": (), "shared_focal": (0,), "two_focals": (0, 1)}[calibration]
-    focals = (K_r[0, 0], K_s[0, 0])
+    focals = (K_r[0, 0], K_s[0, 0])[:num_focals(calibration)]  # the extras' order: f, or f_r then f_s
     return TwoViewResult(
         T_0to1=np.asarray(estimate.T, np.float64), depth_r=np.asarray(estimate.depth_r),
         depth_s=np.asarray(estimate.depth_s), confidence_r=flow.confidence_r, confidence_s=flow.confidence_s,
@@ -182,5 +182,5 @@ def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str
         rotation_std_deg=value(uncertainty.rotation_std_deg),
         translation_direction_std_deg=value(uncertainty.translation_direction_std_deg),
         residual_std_px=value(np.sqrt(uncertainty.residual_variance)), K_r=K_r, K_s=K_s, calibration=calibration,
-        focal_std_px=tuple(float(focals[k] * log_focal_std[k]) for k in focal_indices) if defined and focal_indices
+        focal_std_px=tuple(float(f * std) for f, std in zip(focals, log_focal_std)) if defined and focals
         else None)

@@ -87,6 +87,8 @@ class TwoViewSfM:
         config = self.config
         calibration = config.wba.calibration
         image_r, image_s = check_image_pair(image_r, image_s)
+        if K_r is None and K_s is not None:
+            raise InputError("K_s is given without K_r")
         if K_r is None and calibration == "known":
             raise InputError("the intrinsics are needed with calibration 'known' (or estimate the focal length: "
                              "calibration 'shared_focal' or 'two_focals')")

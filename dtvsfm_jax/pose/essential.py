@@ -12,8 +12,7 @@ defined up to scale; every ``E`` returned here is on the essential manifold
 
 Pieces:
 
-* :func:`essential_from_pose`: ``E = [t]_x R``; :func:`fundamental_from_pose` its
-  ``F = K_s^{-T} E K_r^{-1}`` in pixels.
+* :func:`essential_from_pose`: ``E = [t]_x R``.
 * :func:`normalise_pixels`: ``x = K^{-1} [p; 1]``.
 * :func:`weighted_eight_point`: the normalised 8-point algorithm with per-point weights.
   Each correspondence gives one row ``a_i = sqrt(w_i) (x_s ⊗ x_r)`` of ``A e = 0`` with
@@ -73,12 +72,6 @@ def _safe_divide(numerator, denominator, floor):
 def essential_from_pose(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
     """``E = [t]_x R`` of the pose ``X_s = R X_r + t``."""
     return so3_hat(t) @ R
-
-
-def fundamental_from_pose(T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray) -> jnp.ndarray:
-    """``F = K_s^{-T} [t]_x R K_r^{-1}`` of the pose ``T`` ``(4, 4)``: ``[p_s; 1]^T F [p_r; 1] = 0`` in pixels."""
-    E = essential_from_pose(T[:3, :3], T[:3, 3])
-    return jnp.linalg.inv(K_s).T.astype(E.dtype) @ E @ jnp.linalg.inv(K_r).astype(E.dtype)
 
 
 def normalise_pixels(K: jnp.ndarray, pixels: jnp.ndarray) -> jnp.ndarray:

@@ -35,8 +35,7 @@ import cv2
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
-from dtvsfm_jax.pose.polish import polish_relative_pose
+from dtvsfm_jax.pose.polish import estimate_and_polish
 
 #: The searched focal lengths, in units of the longer image side.
 SEARCH_RANGE = (0.4, 2.8)
@@ -75,19 +74,13 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     low, high = (bound * max(width, height) for bound in SEARCH_RANGE)
     grid = np.geomspace(low, high, SEARCH_POINTS)
     extra = [f for f in extra_candidates if np.isfinite(f) and low <= f <= high]
-    tried: dict[float, tuple] = {}
+    tried = {}  # focal length -> PolishedEstimate
 
     def evaluate(focal: float) -> float:
         K = np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
         cv2.setRNGSeed(int(seed))
-        estimate = estimate_relative_pose_opencv(points_r, points_s, K, K, config=config)
-        if not estimate.success:
-            tried[focal] = (np.inf, None, None, estimate.method)
-        else:
-            T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K, K, config.threshold_px,
-                                                    polish_iterations)
-            tried[focal] = (cost, T, inliers, estimate.method)
-        return tried[focal][0]
+        tried[focal] = estimate_and_polish(points_r, points_s, K, K, config, polish_iterations)
+        return tried[focal].cost
 
     grid_costs = np.array([evaluate(float(f)) for f in grid])
     for focal in extra:
@@ -103,10 +96,10 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     if not bracketed:
         evaluate(float(fallback))
     candidates = np.array(sorted(tried))
-    costs = np.array([tried[f][0] for f in candidates])
+    costs = np.array([tried[f].cost for f in candidates])
     best = float(candidates[np.argmin(costs)]) if bracketed else float(fallback)
-    cost, T, inliers, method = tried[best]
-    if not np.isfinite(cost):
-        return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed, method,
-                           candidates, costs)
-    return FocalSearch(best, T, inliers, True, bracketed, method, candidates, costs)
+    chosen = tried[best]
+    if not np.isfinite(chosen.cost):
+        return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed,
+                           chosen.estimate.method, candidates, costs)
+    return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs)
