@@ -3,6 +3,7 @@ pose.polish, pose.ransac)."""
 
 import dataclasses
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,8 +21,10 @@ from dtvsfm_jax.pose.essential import (
 )
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac, sample_minimal_sets
-from dtvsfm_jax.pose.polish import (POLISH_PROBLEM, POLISH_SOLVER, RotationAndDirection, polish_relative_pose,
-                                    refine_pose_sampson)
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
+from dtvsfm_jax.pose.polish import (POLISH_PROBLEM, POLISH_SOLVER, RotationAndDirection, estimate_and_polish,
+                                    polish_relative_pose, refine_pose_sampson)
 from manifold_checks import check_manifold
 from solvers import ProblemData, Variables, solve, tangent_gradient
 
@@ -236,6 +239,31 @@ def test_host_polish_reaches_the_pose_through_padding_and_outliers():
     # the MSAC cost: each outlier at most tau^2 = 1, the noise-free inliers nearly 0
     assert cost < start_cost and cost <= (~inliers).sum() + 1e-3
 
+
+
+def test_estimate_and_polish_is_the_host_estimate_then_the_polish():
+    """``estimate_and_polish``: OpenCV's estimate, polished, with its MSAC cost; the estimator's own inliers
+    where nothing is polished; infinite cost and the estimator's verdict where it fails."""
+    scene = make_correspondences(6, CorrespondenceSceneConfig(num_points=300, outlier_ratio=0.2, noise_px=0.3))
+    config = EssentialEstimatorConfig(method="usac_magsac")
+    cv2.setRNGSeed(0)
+    polished = estimate_and_polish(scene.points_r, scene.points_s, scene.K_r, scene.K_s, config, 30)
+    cv2.setRNGSeed(0)
+    estimate = estimate_relative_pose_opencv(scene.points_r, scene.points_s, scene.K_r, scene.K_s, config=config)
+    T, inliers, cost = polish_relative_pose(estimate.T_0to1, scene.points_r, scene.points_s, scene.K_r, scene.K_s,
+                                            config.threshold_px, 30)
+    assert polished.estimate.success and polished.cost == pytest.approx(cost)
+    np.testing.assert_allclose(polished.T, T)
+    np.testing.assert_array_equal(polished.inliers, inliers)
+    error = pose_error(polished.T, scene.T_0to1, sign_ambiguous=False)
+    assert float(error.rotation) < 0.2
+    cv2.setRNGSeed(0)
+    unpolished = estimate_and_polish(scene.points_r, scene.points_s, scene.K_r, scene.K_s, config, 0)
+    np.testing.assert_array_equal(unpolished.T, unpolished.estimate.T_0to1)
+    np.testing.assert_array_equal(unpolished.inliers, unpolished.estimate.inlier_mask)
+    assert unpolished.cost >= polished.cost
+    few = estimate_and_polish(scene.points_r[:3], scene.points_s[:3], scene.K_r, scene.K_s, config, 30)
+    assert not few.estimate.success and few.cost == float("inf") and few.estimate.message
 
 def _polish_data(scene, threshold_px, dtype):
     """The scene's correspondences as the polish's :class:`solvers.ProblemData` (unit weights)."""

@@ -1,9 +1,9 @@
 """The starting focal length of a pair by a one-dimensional search over the essential-matrix fit.
 
 For a candidate focal length ``f`` (square pixels, principal point ``c``), the essential
-matrix RANSAC at ``K(f)`` (:func:`dtvsfm_jax.pose.host_estimator.estimate_relative_pose_opencv`,
-OpenCV's generator seeded before each call) followed by the MSAC polish
-(:func:`dtvsfm_jax.pose.polish.polish_relative_pose`) gives a pose and its truncated cost
+matrix RANSAC at ``K(f)`` followed by the MSAC polish
+(:func:`dtvsfm_jax.pose.polish.estimate_and_polish`, OpenCV's generator seeded before
+each call) gives a pose and its truncated cost
 ``C(f) = sum_i min(d_i(f)^2, tau^2)`` over the correspondences (``d_i`` the Sampson
 distance in pixels). Only at the true ``f`` can one essential matrix explain every
 correct correspondence (the fundamental matrix has two more degrees of freedom, which
@@ -20,11 +20,12 @@ pose instead, ``bracketed = False``.
 
 Why not Bougnoux's formula alone: it is exact for a noise-free ``F``, but on the dense
 flow of indoor scenes the fundamental-matrix RANSAC fits a poorly constrained ``F`` (a
-dominant plane leaves it nearly degenerate): on 7 pairs of the ScanNet sample
-(640x480, the classical flow) it gave no plausible focal length on one and was 8 to 140%
-off on the rest, while the pose errors of the essential matrices at the candidate focal
-lengths grow by several degrees for every 10% of focal error. The essential-matrix
-RANSAC at each candidate uses the five-point solver, which a plane does not defeat.
+dominant plane leaves it nearly degenerate, and the formula is sensitive to errors in
+``F`` and to the principal point), while the essential-matrix RANSAC at each candidate
+uses the five-point solver, which a plane does not defeat. The search is no guarantee
+either: where the rotation is small the profile ``C(f)`` is flat and noise decides its
+minimum; the bundle adjustment then refines the start
+(:mod:`dtvsfm_jax.wba.calibration`).
 """
 
 from __future__ import annotations

@@ -11,11 +11,8 @@ the method (``FM_RANSAC``, ``FM_LMEDS`` or a ``USAC_*`` flag; the configuration'
 the epipolar line, pixels), the confidence and ``maxIters``. Its random draws use OpenCV's
 global generator, so :func:`estimate_fundamental_opencv` seeds it (``cv2.setRNGSeed``)
 before each call: without that a run depends on what OpenCV drew before. ``FM_RANSAC``
-stops after a few hypotheses at the inlier ratios of dense flow and its inlier mask is
-then smaller than a USAC method's (on a synthetic test set, 247 against 272 of 270 true
-inliers within one pixel); its final ``F`` is refitted on its inliers. An ``F`` of the
-wrong shape or none at all is a failure with the reason, not an exception; poselib's
-estimator is not offered here.
+refits its final ``F`` on its inliers. An ``F`` of the wrong shape or none at all is a
+failure with the reason, not an exception; poselib's estimator is not offered here.
 """
 
 from __future__ import annotations
@@ -69,7 +66,7 @@ def estimate_fundamental_opencv(points_r, points_s, config: EssentialEstimatorCo
     mask = np.zeros(len(points_r), bool)
     if num_used < max(config.min_points, MINIMAL_POINTS_F):
         return FundamentalEstimate(None, mask, config.method, False, num_used,
-                                   f"too few correspondences for F: {num_used} < {max(config.min_points, 8)}")
+                                   f"too few correspondences for F: {num_used} < {max(config.min_points, MINIMAL_POINTS_F)}")
     cv2.setRNGSeed(int(seed))
     try:
         F, inliers = cv2.findFundamentalMat(np.ascontiguousarray(points_r[used]), np.ascontiguousarray(points_s[used]),
