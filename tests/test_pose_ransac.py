@@ -22,9 +22,9 @@ from dtvsfm_jax.pose.essential import (
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac, sample_minimal_sets
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
-from dtvsfm_jax.pose.polish import (POLISH_PROBLEM, POLISH_SOLVER, RotationAndDirection, estimate_and_polish,
-                                    polish_relative_pose, refine_pose_sampson)
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish, estimate_relative_pose_opencv
+from dtvsfm_jax.pose.polish import (POLISH_PROBLEM, POLISH_SOLVER, RotationAndDirection, polish_relative_pose,
+                                    refine_pose_sampson)
 from manifold_checks import check_manifold
 from solvers import ProblemData, Variables, solve, tangent_gradient
 

@@ -6,8 +6,8 @@ image's size differs from the first's, it is resized to the first's size, its in
 are scaled accordingly, and a note says so. Without ``--intrinsics`` the calibration
 defaults to "shared_focal": one focal length for both images is estimated (started from
 the focal search over the correspondences, :mod:`dtvsfm_jax.pipeline.initial_pose`, or
-from ``--focal-prior``), with the principal point at the image centre, and ``pose.json`` gives the estimated ``K_r`` and ``K_s`` (of the images as
-processed, after any resizing). Exit status: 0 on success, 1 when the pair yields no pose
+from ``--focal-prior``), with the principal point at the image centre, and ``pose.json``
+gives the estimated ``K_r`` and ``K_s`` (of the images as processed, after any resizing). Exit status: 0 on success, 1 when the pair yields no pose
 (``pose.json`` then carries ``failed`` and ``failure_reason``), 2 on bad input.
 """
 

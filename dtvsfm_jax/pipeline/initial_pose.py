@@ -48,7 +48,7 @@ from dtvsfm_jax.pipeline.correspondences import sample_grid_correspondences, sam
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
 from dtvsfm_jax.pose.focal_search import search_focal
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
-from dtvsfm_jax.pose.polish import estimate_and_polish
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
 from dtvsfm_jax.wba.calibration import with_focal
 

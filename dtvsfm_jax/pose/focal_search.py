@@ -2,7 +2,7 @@
 
 For a candidate focal length ``f`` (square pixels, principal point ``c``), the essential
 matrix RANSAC at ``K(f)`` followed by the MSAC polish
-(:func:`dtvsfm_jax.pose.polish.estimate_and_polish`, OpenCV's generator seeded before
+(:func:`dtvsfm_jax.pose.host_estimator.estimate_and_polish`, OpenCV's generator seeded before
 each call) gives a pose and its truncated cost
 ``C(f) = sum_i min(d_i(f)^2, tau^2)`` over the correspondences (``d_i`` the Sampson
 distance in pixels). Only at the true ``f`` can one essential matrix explain every
@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.polish import estimate_and_polish
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish
 
 #: The searched focal lengths, in units of the longer image side.
 SEARCH_RANGE = (0.4, 2.8)

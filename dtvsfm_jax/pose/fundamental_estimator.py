@@ -64,9 +64,10 @@ def estimate_fundamental_opencv(points_r, points_s, config: EssentialEstimatorCo
     used = np.all(np.isfinite(points_r), axis=1) & np.all(np.isfinite(points_s), axis=1)
     num_used = int(used.sum())
     mask = np.zeros(len(points_r), bool)
-    if num_used < max(config.min_points, MINIMAL_POINTS_F):
+    fewest = max(config.min_points, MINIMAL_POINTS_F)
+    if num_used < fewest:
         return FundamentalEstimate(None, mask, config.method, False, num_used,
-                                   f"too few correspondences for F: {num_used} < {max(config.min_points, MINIMAL_POINTS_F)}")
+                                   f"too few correspondences for F: {num_used} < {fewest}")
     cv2.setRNGSeed(int(seed))
     try:
         F, inliers = cv2.findFundamentalMat(np.ascontiguousarray(points_r[used]), np.ascontiguousarray(points_s[used]),

@@ -34,17 +34,22 @@ package is installed (the optional extra ``pip install -e ".[poselib]"``); where
 not, :func:`estimate_relative_pose_opencv` raises :class:`~dtvsfm_jax.errors.InputError`.
 Fewer than ``min_points`` poselib inliers (or its zero-translation "no solution") is a
 failure, as for OpenCV.
+
+:func:`estimate_and_polish` is the estimate followed by the MSAC polish of
+:mod:`dtvsfm_jax.pose.polish`, with the polished pose's MSAC cost.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import MINIMAL_POINTS, OPENCV_METHOD_NAMES, EssentialEstimatorConfig
+from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.validation import check_intrinsics
 
 #: OpenCV's robust estimators by the configuration's names.
@@ -220,3 +225,29 @@ def estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, weights=None,
                        + f"cheirality: {num_in_front} of {int(inliers.sum())} inliers in front of both cameras"
                        " (no parallax?)")
     return success(method, fallback_used, R, t, inliers, num_in_front, message)
+
+
+class PolishedEstimate(NamedTuple):
+    """:func:`estimate_and_polish`'s result: the estimator's verdict, the polished pose, its inliers and MSAC cost.
+
+    ``estimate`` the estimator's :class:`RelativePoseEstimate`; ``T`` ``(4, 4)`` and
+    ``inliers`` ``(N,)`` as :func:`~dtvsfm_jax.pose.polish.polish_relative_pose` gives them
+    (the estimator's own inliers where nothing was polished); ``cost`` ``sum_i min(d_i^2,
+    tau^2)`` (px^2) of ``T``, ``inf`` where the estimator failed.
+    """
+
+    estimate: RelativePoseEstimate
+    T: np.ndarray
+    inliers: np.ndarray
+    cost: float
+
+
+def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig,
+                        iterations: int) -> PolishedEstimate:
+    """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish."""
+    estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
+    if not estimate.success:
+        return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
+    T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
+                                            iterations)
+    return PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)

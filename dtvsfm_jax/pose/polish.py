@@ -31,8 +31,6 @@ ever rising. The correspondences are one site group without a local parameter
 (:attr:`solvers.StructuredProblem.global_residual_fns`); the cost is evaluated from the
 squared Sampson distance (``cost_fn``: the same number as ``1/2 sum w r^2``, computed as
 the MSAC cost elsewhere is). The settings are :data:`POLISH_SOLVER`'s.
-:func:`estimate_and_polish` is the host estimate (OpenCV's or poselib's) followed by
-this polish, with the MSAC cost of the result.
 """
 
 from __future__ import annotations
@@ -46,8 +44,6 @@ import numpy as np
 
 from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
-from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.host_estimator import RelativePoseEstimate, estimate_relative_pose_opencv
 from solvers import LevenbergMarquardt, ProblemData, StructuredProblem, Unrolled, Variables, solve
 from solvers.lie import so3_exp
 
@@ -181,28 +177,3 @@ def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: flo
     error_sq = np.asarray(sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s))[:count]
     return T, error_sq < threshold_px ** 2, float(np.sum(np.minimum(error_sq, threshold_px ** 2)))
 
-
-class PolishedEstimate(NamedTuple):
-    """:func:`estimate_and_polish`'s result: the estimator's verdict, the polished pose, its inliers and MSAC cost.
-
-    ``estimate`` the host estimator's :class:`~dtvsfm_jax.pose.host_estimator.RelativePoseEstimate`;
-    ``T`` ``(4, 4)`` and ``inliers`` ``(N,)`` as :func:`polish_relative_pose` gives them (the
-    estimator's own inliers where nothing was polished); ``cost`` ``sum_i min(d_i^2, tau^2)``
-    (px^2), ``inf`` where the estimator failed.
-    """
-
-    estimate: RelativePoseEstimate
-    T: np.ndarray
-    inliers: np.ndarray
-    cost: float
-
-
-def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig,
-                        iterations: int) -> PolishedEstimate:
-    """The host estimate of ``config`` on pixel correspondences ``(N, 2)``, then :func:`polish_relative_pose`."""
-    estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
-    if not estimate.success:
-        return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
-    T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
-                                            iterations)
-    return PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
