@@ -13,9 +13,9 @@ adjustment). Reported per dataset and mode: AUC@5/10/20 (percent, SuperGlue's
 ``pose_auc``, failures at 180 degrees), failures, the median time after the flow (the
 RANSAC, with the focal search where the focal is unknown, the WBA and the refinement;
 each mode runs the first pair once untimed first, so compilation is not timed); for the
-withheld mode the median relative error of the final focal length and of its start
-against the true focal length (the mean of the true ``fx`` and ``fy`` of the evaluated
-images), how many starts came from the size prior, and the pairs whose focal the flag
+withheld mode the median relative error of the final focal length (over the pairs that
+did not fail, ``n_focal_error``) and of its start against the true focal length (the mean
+of the true ``fx`` and ``fy`` of the evaluated images), how many starts came from the size prior, and the pairs whose focal the flag
 ``focal_observed`` says the data did not decide.
 
 Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
@@ -80,7 +80,8 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
         for mode in MODES:
             start = time.perf_counter()
             result = run(mode, sample, flow)
-            entry = {"failed": result.failed, "post_flow_ms": 1000.0 * (time.perf_counter() - start)}  # flow given
+            entry = {"failed": result.failed, "failure_reason": result.failure_reason,
+                     "post_flow_ms": 1000.0 * (time.perf_counter() - start)}  # the flow is given
             if result.failed:
                 entry.update(rotation_error_deg=FAILED_ERROR_DEG, translation_error_deg=FAILED_ERROR_DEG,
                              pose_error_deg=FAILED_ERROR_DEG)
@@ -116,7 +117,7 @@ def summarise(rows: list[dict]) -> dict:
     final = [entry["focal_error_rel"] for entry in withheld if not entry["failed"]]
     starts = [entry["focal_start_error_rel"] for entry in withheld if entry.get("focal_start_error_rel") is not None]
     summary["shared_focal"].update(
-        median_focal_error_rel=float(np.median(final)) if final else None,
+        median_focal_error_rel=float(np.median(final)) if final else None, n_focal_error=len(final),
         median_focal_start_error_rel=float(np.median(starts)) if starts else None,
         n_focal_from_size_prior=sum(entry.get("focal_source") == "size_prior" for entry in withheld),
         n_focal_not_observed=sum(entry.get("focal_observed") == [False] for entry in withheld))
@@ -164,7 +165,8 @@ def main() -> None:
         if (args.scannet / "pairs_with_gt.txt").is_file():
             report["scannet"] = scannet(args.scannet, 2 if args.quick else None)
         else:
-            print(f"no ScanNet sample at {args.scannet}: skipped", file=sys.stderr)
+            report["scannet"] = {"skipped": f"no ScanNet sample at {args.scannet} (pairs_with_gt.txt)"}
+            print(f"dtvsfm self-calibration benchmark: {report['scannet']['skipped']}: skipped", file=sys.stderr)
     headline = {"scannet": _headline(report["scannet"])} if "scannet" in report else {}
     if "synthetic" in report:
         headline["synthetic"] = {name: _headline(part) for name, part in report["synthetic"].items()}
