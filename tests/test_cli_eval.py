@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+import dtvsfm_jax.pipeline.two_view as two_view
 from dtvsfm_jax.cli.main import main
 from dtvsfm_jax.data.depth_png import write_depth_png
 from dtvsfm_jax.data.images import write_image
@@ -181,3 +182,26 @@ def test_eval_tum_writes_the_chained_trajectory_in_the_tum_layout(tmp_path, caps
     # Two positions align exactly under a similarity.
     assert summary["ate"]["rmse"] < 1e-9 and summary["ate"]["n_used"] == 2
     assert "ATE RMSE" in capsys.readouterr().out
+
+
+
+def test_eval_pairs_withholds_the_intrinsics_under_an_unknown_focal(evaluated, tmp_path, monkeypatch):
+    """``--calibration shared_focal``: the pipeline is called without the pairs file's K, and the row gives the
+    estimated focal length (the same for both images). Its accuracy is the self-calibration tests' and benchmark's."""
+    calls = []
+    real_run = two_view.TwoViewSfM.run
+
+    def recording_run(self, image_r, image_s, K_r=None, K_s=None):
+        result = real_run(self, image_r, image_s, K_r, K_s)
+        calls.append((K_r, K_s, result))
+        return result
+
+    monkeypatch.setattr(two_view.TwoViewSfM, "run", recording_run)
+    root = evaluated["root"]
+    status = main(["eval", "pairs", "--pairs", str(root / PAIRS_FILE), "--images", str(root), "--limit", "1",
+                   "--json", str(tmp_path / "eval.json"), "--refinement-iterations", "0", "--calibration", "shared_focal"])
+    assert status == 0 and len(calls) == 1
+    K_r, K_s, result = calls[0]
+    assert K_r is None and K_s is None and result.flags["focal_source_r"] in ("search", "size_prior")
+    entry = json.loads((tmp_path / "eval.json").read_text())["per_pair"][0]
+    assert not entry["failed"] and entry["focal_r"] == entry["focal_s"] == pytest.approx(result.K_r[0, 0], rel=1e-12)
