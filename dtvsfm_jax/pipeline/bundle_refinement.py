@@ -12,7 +12,9 @@ the previous round's ``(T, Z_r, Z_s)`` (:mod:`.refinement`) and then run the bun
 adjustment again, warm-started from the previous solution. ``Z`` is the previous
 round's WBA depth, or, given the depth network's inputs, the network's depth at the
 previous round's pose (:mod:`.refinement_depth`); the warm start uses the WBA depth
-either way. Rounds ``1..N`` are a
+either way. Where the focal lengths are unknown, each round starts from the previous
+round's intrinsics (and its induced flow uses them), and every round's focal prior is
+centred on the focal lengths of the start. Rounds ``1..N`` are a
 ``lax.scan``, so the compiled program does not grow with ``N``. Round 0
 (:func:`first_bundle_adjustment`) and rounds ``1..N`` (:func:`refinement_rounds`) are
 functions of their own; :func:`bundle_adjust_and_refine` composes them in one jit.
@@ -40,6 +42,7 @@ from dtvsfm_jax.pipeline.config import DEPTH_STARTS, RefinementConfig
 from dtvsfm_jax.pipeline.refinement import refine_sites
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs, network_depths
 from dtvsfm_jax.wba import PoseUncertainty, WBAConfig, WBAResult, solve_wba
+from dtvsfm_jax.wba.calibration import initial_log_focals
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -76,6 +79,9 @@ class RefinedGeometry(NamedTuple):
     depth_s: jnp.ndarray
     parallax_ok: jnp.ndarray
     uncertainty: PoseUncertainty  # of the last round's solution
+    K_r: jnp.ndarray  # (3, 3), the last round's intrinsics (estimated where the focal lengths are unknown)
+    K_s: jnp.ndarray
+    focal_observed: jnp.ndarray  # (k,), the last round's WBAResult.focal_observed
     history: RefinementHistory
 
 
@@ -118,15 +124,22 @@ class FirstAdjustment(NamedTuple):
     observed_s: jnp.ndarray
 
 
+def _focal_prior(K_r, K_s, wba: WBAConfig):
+    """Every round's focal prior centre: the focal length(s) of the start ``K_r``, ``K_s``."""
+    return jnp.exp(initial_log_focals(K_r, K_s, wba.calibration))
+
+
 @partial(solver_jit, static_argnames=("wba", "n_dense"))
-def _solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s, K_r, K_s, wba: WBAConfig, n_dense: int):
-    """One bundle adjustment from ``T`` and the site depths: ``(solution, record, observed pixels of both views)``.
+def _solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s, K_r, K_s, focal_prior, wba: WBAConfig,
+                 n_dense: int):
+    """One bundle adjustment from ``T``, ``K_r``, ``K_s`` and the site depths: ``(solution, record, observed pixels)``.
 
     Jitted on its own so that the rounds, whose arguments have the same shapes, share one
     trace (and one lowering) of the solver: tracing the solver takes seconds, and a run
     whose compiled programs come from the persistent cache still traces them.
     """
-    solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, config=wba)
+    solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, focal_prior=focal_prior,
+                         config=wba)
     record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
     observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
     return solution, record, observed
@@ -140,7 +153,8 @@ def first_bundle_adjustment(T_init: jax.Array, forward: DirectionSites, backward
       T_init: ``(4, 4)`` initial pose (RANSAC).
       forward, backward: the reference-to-source and source-to-reference evidence; the
         extra sites' count ``M`` may be 0.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics; where ``wba.calibration`` makes the focal lengths
+        unknown, the start and the centre of the focal prior.
       wba: the bundle adjustment.
       depth_start: "both", "triangulated" or "ones"; with "both" the solution of the
         lower final cost (finite first) is kept.
@@ -152,8 +166,9 @@ def first_bundle_adjustment(T_init: jax.Array, forward: DirectionSites, backward
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
     T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
     starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
+    focal_prior = _focal_prior(K_r, K_s, wba)
     rounds = [_solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s),
-                           K_r, K_s, wba, height * width)
+                           K_r, K_s, focal_prior, wba, height * width)
               for start in starts]
     solution, record, (observed_r, observed_s) = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
     return FirstAdjustment(solution, record, observed_r, observed_s)
@@ -166,7 +181,9 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
 
     Args:
       first: round 0's solution, warm start of round 1.
-      forward, backward, K_r, K_s: the evidence and intrinsics round 0 was given.
+      forward, backward, K_r, K_s: the evidence and intrinsics round 0 was given (``K_r``,
+        ``K_s`` centre every round's focal prior; each round starts from the previous
+        round's intrinsics).
       refinement: rounds, referee depth, RBF width and flow mix.
       wba: the bundle adjustment of every round.
       depth_network: the depth network and the two images; needed (and used) when
@@ -177,9 +194,10 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
     height, width = forward.weight.shape
     n_dense = height * width
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
+    focal_prior = _focal_prior(K_r, K_s, wba)
 
-    def referee_depths(T, site_depth_r, site_depth_s):
-        """Per site, the depth of the induced flow: the WBA's, or the network's at ``T``."""
+    def referee_depths(T, K_r, K_s, site_depth_r, site_depth_s):
+        """Per site, the depth of the induced flow: the WBA's, or the network's at ``T`` (and ``K_r``, ``K_s``)."""
         if depth_network is None:
             return site_depth_r, site_depth_s
 
@@ -197,28 +215,33 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
         return at_sites(depth_r, sites_r), at_sites(depth_s, sites_s)
 
     def one_round(carry, _):
-        T, site_depth_r, site_depth_s = carry
-        referee_r, referee_s = referee_depths(T, site_depth_r, site_depth_s)
+        T, K_r, K_s, site_depth_r, site_depth_s = carry
+        referee_r, referee_s = referee_depths(T, K_r, K_s, site_depth_r, site_depth_s)
         refine = partial(refine_sites, to_size=(height, width), sigma=refinement.rbf_sigma, alpha=refinement.flow_mix)
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = _solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s, K_r, K_s,
-                                                  wba, n_dense)
-        return (solution.T, solution.depth_r, solution.depth_s), (record, solution.parallax_ok, solution.uncertainty,
-                                                                  observed)
+                                                  focal_prior, wba, n_dense)
+        carry = (solution.T, solution.K_r, solution.K_s, solution.depth_r, solution.depth_s)
+        return carry, (record, last_of(solution), observed)
+
+    def last_of(solution):
+        """What the result keeps of the last round only."""
+        return solution.parallax_ok, solution.uncertainty, solution.K_r, solution.K_s, solution.focal_observed
 
     start = first.solution
-    (T, site_depth_r, site_depth_s), (history, parallax, uncertainty, (observed_r, observed_s)) = jax.lax.scan(
-        one_round, (start.T, start.depth_r, start.depth_s), None, length=refinement.iterations)
+    (T, _, _, site_depth_r, site_depth_s), (history, last, (observed_r, observed_s)) = jax.lax.scan(
+        one_round, (start.T, start.K_r, start.K_s, start.depth_r, start.depth_s), None,
+        length=refinement.iterations)
     prepend_first = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
     history = jax.tree_util.tree_map(prepend_first, first.record, history)
-    parallax = prepend_first(start.parallax_ok, parallax)
-    uncertainty = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1], start.uncertainty, uncertainty)
+    parallax, uncertainty, K_r, K_s, focal_observed = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1],
+                                                                             last_of(start), last)
     observed_r = jnp.concatenate([first.observed_r[None], observed_r])
     observed_s = jnp.concatenate([first.observed_s[None], observed_s])
     depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
     depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
-    return RefinedGeometry(T, depth_r, depth_s, parallax[-1], uncertainty, history)
+    return RefinedGeometry(T, depth_r, depth_s, parallax, uncertainty, K_r, K_s, focal_observed, history)
 
 
 @partial(solver_jit, static_argnames=("refinement", "wba", "depth_start"))
@@ -234,7 +257,8 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
       T_init: ``(4, 4)`` initial pose (RANSAC).
       forward, backward: the reference-to-source and source-to-reference evidence; the
         extra sites' count ``M`` may be 0.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics; where ``wba.calibration`` makes the focal lengths
+        unknown, the start, and the centre of every round's focal prior.
       refinement: rounds, referee depth, RBF width and flow mix.
       wba: the bundle adjustment of every round.
       depth_start: "both", "triangulated" or "ones" (module docstring).

@@ -6,8 +6,8 @@ and the RANSAC inlier flags of the sparse matches (an :class:`~.initial_pose.Ini
 :func:`refine_initial_pose` then runs, with static shapes (jit, vmap, sharding, grad):
 
 1. the mask ``m = [c >= gamma and epipolar inlier of the initial pose]`` of both views
-   (:mod:`.correspondences`) and the weights ``w = m c`` (zero backwards when
-   ``use_backward_flow`` is off);
+   (:mod:`.correspondences`; at the starting intrinsics where the focal lengths are
+   unknown) and the weights ``w = m c`` (zero backwards when ``use_backward_flow`` is off);
 2. the sparse matches that are RANSAC inliers as extra WBA sites of both directions,
    with their weights (zero when ``use_sparse_matches`` is off); steps 1 and 2 are
    :func:`weighted_evidence`;
@@ -51,7 +51,9 @@ class PoseEstimate(NamedTuple):
     the RANSAC sample, ``num_inliers`` the RANSAC's inliers among them, ``num_weighted``
     the pixels with a positive WBA weight; ``ransac_success`` the initial pose's own
     verdict; ``uncertainty`` the pose covariance of the last bundle adjustment
-    (:mod:`dtvsfm_jax.wba.covariance`); ``history`` one entry per bundle adjustment.
+    (:mod:`dtvsfm_jax.wba.covariance`); ``K_r``, ``K_s`` its intrinsics (estimated where the
+    focal lengths are unknown) and ``focal_observed`` ``(k,)`` whether the data, not the
+    focal prior, decided each focal length; ``history`` one entry per bundle adjustment.
     """
 
     T: jax.Array
@@ -67,6 +69,9 @@ class PoseEstimate(NamedTuple):
     ransac_success: jax.Array
     success: jax.Array
     uncertainty: PoseUncertainty
+    K_r: jax.Array
+    K_s: jax.Array
+    focal_observed: jax.Array
     history: RefinementHistory
 
 
@@ -118,7 +123,7 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
     Args:
       flow: both flows ``(H, W, 2)`` and confidences ``(H, W)``.
       initial: the initial pose and the RANSAC inlier flags of ``sparse``.
-      K_r, K_s: ``(3, 3)`` intrinsics.
+      K_r, K_s: ``(3, 3)`` intrinsics (the start where the focal lengths are unknown).
       sparse: ``(M,)`` sparse matches (zero-weight padding allowed; ``M`` may be 0).
       config: the pipeline configuration (static).
       depth_network: the depth network and the images, when ``config.refinement.depth``
@@ -140,7 +145,8 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
         T_ransac=T0, mask_r=evidence.mask_r, mask_s=evidence.mask_s, num_correspondences=initial.num_correspondences,
         num_inliers=initial.num_inliers, num_weighted=num_weighted, parallax_ok=geometry.parallax_ok & success,
         ransac_success=initial.success, success=success,
-        uncertainty=geometry.uncertainty._replace(ok=geometry.uncertainty.ok & success), history=geometry.history)
+        uncertainty=geometry.uncertainty._replace(ok=geometry.uncertainty.ok & success), K_r=geometry.K_r,
+        K_s=geometry.K_s, focal_observed=geometry.focal_observed & success, history=geometry.history)
 
 
 #: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage).
