@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import jaxlie
 import jaxls
 
-from dtvsfm_jax.wba import WBAConfig
+from dtvsfm_jax.wba import WBAConfig, WBAPrior
 from solvers import PoseAndExtras
 
 #: The lower clamp of the depths (ours: :attr:`WBAConfig.min_depth`).
@@ -64,7 +64,7 @@ def _pose_of(values, pose_var):
     return PoseAndExtras(jnp.concatenate([top, jnp.eye(1, 4, 3, dtype=top.dtype)], axis=0), jnp.zeros((0,), top.dtype))
 
 
-def _costs(problem, sites, weights, K, sqrt_mu, n):
+def _costs(problem, sites, weights, K, prior, n):
     """The batched jaxls costs of both directions and the gauge prior (module docstring)."""
     forward_fn, backward_fn = problem.residual_fns
 
@@ -77,24 +77,25 @@ def _costs(problem, sites, weights, K, sqrt_mu, n):
         return sqrt_w * backward_fn(_pose_of(values, pose_var), values[depth_var], tuple(site), (K, K))
 
     @jaxls.Cost.factory(jac_mode=JAC_MODE)
-    def gauge_prior(values, pose_var, sqrt_mu):
-        return problem.prior_fn(_pose_of(values, pose_var), sqrt_mu)
+    def gauge_prior(values, pose_var, sqrt_mu):  # known intrinsics: the priors are the gauge's alone
+        return problem.prior_fn(_pose_of(values, pose_var),
+                                WBAPrior(sqrt_mu, jnp.zeros_like(sqrt_mu), jnp.zeros((0,), sqrt_mu.dtype)))
 
     pose_var = jaxls.SE3Var(0)
     ids = jnp.arange(2 * n)
     return [forward_site(pose_var, DepthVar(ids[:n]), jnp.stack(sites[0], axis=-1), jnp.sqrt(weights[0]), K[None]),
             backward_site(pose_var, DepthVar(ids[n:]), jnp.stack(sites[1], axis=-1), jnp.sqrt(weights[1]), K[None]),
-            gauge_prior(pose_var, sqrt_mu)], [pose_var, DepthVar(ids)]
+            gauge_prior(pose_var, prior.sqrt_mu)], [pose_var, DepthVar(ids)]
 
 
-def jaxls_problem(K, sites, weights, sqrt_mu, problem):
+def jaxls_problem(K, sites, weights, prior, problem):
     """The analyzed jaxls problem of :func:`solver_speed.objective_data`'s pieces.
 
     The depths are eliminated by the Schur complement (``schur_elimination=(DepthVar,)``,
     what jaxls' ``"auto"`` picks too: every cost touches one depth), leaving the 6x6
     reduced pose system.
     """
-    costs, variables = _costs(problem, sites, weights, K, sqrt_mu, sites[0][0].shape[0])
+    costs, variables = _costs(problem, sites, weights, K, prior, sites[0][0].shape[0])
     return jaxls.LeastSquaresProblem(costs, variables).analyze(schur_elimination=(DepthVar,))
 
 

@@ -71,7 +71,7 @@ import scipy.optimize
 import scipy.sparse
 
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
-from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, gauge_strength, solve_wba_dense, wba_problem
+from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, solve_wba_dense, wba_prior, wba_problem
 from solvers import Implicit, PoseAndExtras, Unrolled
 from solvers.compilation import compiler_options
 from solvers.lie import se3_exp, se3_inverse
@@ -147,11 +147,11 @@ def pair_args(pair):
 
 
 def objective_data(pair, dtype):
-    """The WBA objective's data: ``(T0, K, sites, weights, sqrt_mu, problem)``.
+    """The WBA objective's data: ``(T0, K, sites, weights, prior, problem)``.
 
     ``T0`` the start ``T_init`` scaled to ``|t| = 1``; ``sites`` and ``weights`` one entry
-    per direction (forward, backward), flat ``(px, py, qx, qy)`` and ``w``; ``sqrt_mu``
-    the gauge prior's strength; ``problem`` the :func:`wba_problem` whose residuals and
+    per direction (forward, backward), flat ``(px, py, qx, qy)`` and ``w``; ``prior``
+    the priors' data (:class:`dtvsfm_jax.wba.WBAPrior`: known intrinsics, the gauge prior alone); ``problem`` the :func:`wba_problem` whose residuals and
     prior define the objective.
     """
     height, width = pair["flow_r"].shape[:2]
@@ -162,8 +162,7 @@ def objective_data(pair, dtype):
     sites = [(grid[:, 0], grid[:, 1], grid[:, 0] + f.reshape(-1, 2)[:, 0].astype(dtype),
               grid[:, 1] + f.reshape(-1, 2)[:, 1].astype(dtype)) for f in (pair["flow_r"], pair["flow_s"])]
     weights = [w.ravel().astype(dtype) for w in (pair["weight_r"], pair["weight_s"])]
-    sqrt_mu = gauge_strength(*weights, K, K, WBAConfig())
-    return T0, K, sites, weights, sqrt_mu, wba_problem(WBAConfig())
+    return T0, K, sites, weights, wba_prior(*weights, K, K, WBAConfig()), wba_problem(WBAConfig())
 
 
 def objective_pieces(pair, dtype):
@@ -172,7 +171,7 @@ def objective_pieces(pair, dtype):
     ``y = (xi, depth_r, depth_s)`` with pose ``exp(xi) T0``, the unit-translation start.
     """
     height, width = pair["flow_r"].shape[:2]
-    T0, K, sites, weights, sqrt_mu, problem = objective_data(pair, dtype)
+    T0, K, sites, weights, prior, problem = objective_data(pair, dtype)
 
     def residuals(y, args=None):
         xi, depth_r, depth_s = y
@@ -181,7 +180,7 @@ def objective_pieces(pair, dtype):
         for fn, d, s, w in zip(problem.residual_fns, (depth_r, depth_s), sites, weights):
             r = jax.vmap(fn, in_axes=(None, 0, 0, None))(g, d, s, (K, K))
             out.append((jnp.sqrt(w)[:, None] * r).ravel())
-        return jnp.concatenate(out + [problem.prior_fn(g, sqrt_mu)])
+        return jnp.concatenate(out + [problem.prior_fn(g, prior)])
 
     n = height * width
     y0 = (jnp.zeros(6, dtype), jnp.ones(n, dtype), jnp.ones(n, dtype))
@@ -399,8 +398,8 @@ def jaxls_objective_mismatch():
     with float64():
         pair = synthetic_pair(6, 8, seed=1, dtype=jnp.float64)
         residuals, y0 = objective_pieces(pair, jnp.float64)
-        T0, K, sites, weights, sqrt_mu, problem = objective_data(pair, jnp.float64)
-        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, sqrt_mu, problem)
+        T0, K, sites, weights, prior, problem = objective_data(pair, jnp.float64)
+        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, prior, problem)
         depths = jnp.asarray(np.random.default_rng(0).uniform(1.0, 3.0, (2, y0[1].shape[0])))
         for label, y in (("start", y0), ("random depths", (y0[0], depths[0], depths[1]))):
             ours = 0.5 * float(jnp.sum(residuals(y) ** 2))
@@ -424,10 +423,10 @@ def run_jaxls(pair, repeats, dtype, max_iterations, options, ours_ms, ours_defau
 
     height, width = pair["flow_r"].shape[:2]
     with float64() if dtype == jnp.float64 else contextlib.nullcontext():
-        T0, K, sites, weights, sqrt_mu, problem = objective_data(
+        T0, K, sites, weights, prior, problem = objective_data(
             jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), pair), dtype)
         start = time.perf_counter()
-        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, sqrt_mu, problem)
+        analyzed = jaxls_peer.jaxls_problem(K, sites, weights, prior, problem)
         analyze_s = time.perf_counter() - start
         n = height * width
         initial = jaxls_peer.values_at(T0, jnp.ones(n, dtype), jnp.ones(n, dtype))
