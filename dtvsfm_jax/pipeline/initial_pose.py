@@ -243,6 +243,5 @@ def jax_initial_pose(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: Sp
     estimate = estimate_essential_ransac(points_r, points_s, K_r.astype(dtype), K_s.astype(dtype), key_ransac,
                                          weights=valid.astype(dtype), config=ransac)
     sparse_inliers = estimate.inlier_mask[points_r.shape[0] - num_sparse:] & (sparse_weights > 0)
-    T = estimate.T_0to1.astype(dtype)
-    return InitialPose(T, estimate.success, jnp.sum(valid).astype(jnp.int32),
+    return InitialPose(estimate.T_0to1.astype(dtype), estimate.success, jnp.sum(valid).astype(jnp.int32),
                        jnp.asarray(estimate.num_inliers, jnp.int32), sparse_inliers.astype(dtype))

@@ -36,10 +36,10 @@ import jax
 import jax.numpy as jnp
 
 from dtvsfm_jax.depth.predict import load_depth_model, predict_depth, predict_source_depth
+from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowBackend, make_flow_backend
 from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.config import PipelineConfig
-from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches, starting_intrinsics
 from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow, failure_reason, refine_initial_pose_jit
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
