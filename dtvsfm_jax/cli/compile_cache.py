@@ -27,6 +27,8 @@ from typing import Mapping
 
 import jax
 
+from dtvsfm_jax.checkpoints.user_cache import user_cache_root
+
 #: Environment variable naming the cache folder (overrides the XDG default).
 CACHE_DIR_ENV = "DTVSFM_CACHE_DIR"
 #: Environment variable that turns the cache off when set to 1 / true / yes / on.
@@ -44,8 +46,7 @@ def compile_cache_dir(environ: Mapping[str, str] = os.environ) -> Path:
     """The cache folder: ``$DTVSFM_CACHE_DIR``, else ``$XDG_CACHE_HOME/dtvsfm-jax/jax``, else ``~/.cache/...``."""
     if environ.get(CACHE_DIR_ENV):
         return Path(environ[CACHE_DIR_ENV]).expanduser()
-    base = Path(environ["XDG_CACHE_HOME"]) if environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
-    return base / "dtvsfm-jax" / "jax"
+    return user_cache_root(environ) / "jax"
 
 
 def compile_cache_disabled(no_compile_cache: bool, environ: Mapping[str, str] = os.environ) -> bool:
