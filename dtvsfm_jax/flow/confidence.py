@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dtvsfm_jax.flow import photometric
-from dtvsfm_jax.flow.sparse_matching import sampson_distance
+from dtvsfm_jax.flow.sparse_matching import epipolar_lines, sampson_distance_to_lines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,27 +58,53 @@ class ConfidenceFactors(NamedTuple):
         return self.forward_backward * self.photometric * self.texture * self.epipolar * self.visible
 
 
+class ConfidenceScorer:
+    """The factors of flows leaving 8-bit grey image ``a`` towards ``b`` (module docstring).
+
+    What does not depend on the flow is computed once, on construction: the float
+    images, the window statistics of ``a`` (for NCC and the texture factor) and, with a
+    fundamental matrix ``F_ab``, the epipolar line ``l(p) = F_ab (p, 1)`` of every pixel
+    ``p`` of ``a``. :meth:`factors` then scores any number of candidate flows; the
+    prewarp refinement scores dozens per image pair.
+    """
+
+    def __init__(self, gray_a: np.ndarray, gray_b: np.ndarray, fundamental_ab: np.ndarray | None,
+                 config: ConfidenceConfig):
+        self.config = config
+        self.height, self.width = gray_a.shape
+        self.a = gray_a.astype(np.float32) / 255.0
+        self.b = gray_b.astype(np.float32) / 255.0
+        self.statistics_a = photometric.local_statistics(self.a, config.ncc_window)
+        self.texture = np.clip(np.sqrt(self.statistics_a[1]) / config.texture_std, 0.0, 1.0).astype(np.float32)
+        self.grid = photometric.pixel_grid(self.height, self.width)
+        self.fundamental = fundamental_ab
+        self.lines = None if fundamental_ab is None else epipolar_lines(fundamental_ab, self.grid)
+
+    def factors(self, flow_ab: np.ndarray, flow_ba: np.ndarray) -> ConfidenceFactors:
+        """The factors of ``flow_ab`` (``(H, W, 2)``), with ``flow_ba`` the flow back; epipolar is 1 without ``F``."""
+        config = self.config
+        finite = np.isfinite(flow_ab[..., 0]) & np.isfinite(flow_ab[..., 1])
+        flow_ab = np.where(finite[..., None], flow_ab, 0.0).astype(np.float32)
+        target = self.grid + flow_ab
+        ncc = photometric.normalised_cross_correlation(self.a, photometric.sample(self.b, target), config.ncc_window,
+                                                       self.statistics_a)
+        round_trip = photometric.round_trip_error(flow_ab, flow_ba)
+        if self.lines is None:
+            epipolar = np.ones((self.height, self.width), np.float32)
+        else:
+            distance = sampson_distance_to_lines(self.fundamental, self.lines, target)
+            epipolar = np.exp(-np.square(distance / config.sigma_epipolar_px)).astype(np.float32)
+        return ConfidenceFactors(
+            forward_backward=np.nan_to_num(np.exp(-np.square(round_trip / config.sigma_fb_px)),
+                                           nan=0.0).astype(np.float32),
+            photometric=np.clip((ncc - config.ncc_min) / (1.0 - config.ncc_min), 0.0, 1.0).astype(np.float32),
+            texture=self.texture,
+            epipolar=np.nan_to_num(epipolar, nan=0.0),
+            visible=(photometric.inside(target, self.height, self.width) & finite).astype(np.float32),
+        )
+
+
 def confidence_factors(gray_a: np.ndarray, gray_b: np.ndarray, flow_ab: np.ndarray, flow_ba: np.ndarray,
                        fundamental_ab: np.ndarray | None, config: ConfidenceConfig) -> ConfidenceFactors:
-    """Factors for the flow leaving 8-bit grey image ``a``; the epipolar one is 1 without ``F``."""
-    height, width = gray_a.shape
-    a = gray_a.astype(np.float32) / 255.0
-    b = gray_b.astype(np.float32) / 255.0
-    finite = np.all(np.isfinite(flow_ab), axis=-1)
-    flow_ab = np.where(finite[..., None], flow_ab, 0.0).astype(np.float32)
-    target = photometric.pixel_grid(height, width) + flow_ab
-    ncc = photometric.normalised_cross_correlation(a, photometric.sample(b, target), config.ncc_window)
-    round_trip = photometric.round_trip_error(flow_ab, flow_ba)
-    _, variance = photometric.local_statistics(a, config.ncc_window)
-    if fundamental_ab is None:
-        epipolar = np.ones((height, width), np.float32)
-    else:
-        distance = sampson_distance(fundamental_ab, target - flow_ab, target)
-        epipolar = np.exp(-np.square(distance / config.sigma_epipolar_px)).astype(np.float32)
-    return ConfidenceFactors(
-        forward_backward=np.nan_to_num(np.exp(-np.square(round_trip / config.sigma_fb_px)), nan=0.0).astype(np.float32),
-        photometric=np.clip((ncc - config.ncc_min) / (1.0 - config.ncc_min), 0.0, 1.0).astype(np.float32),
-        texture=np.clip(np.sqrt(variance) / config.texture_std, 0.0, 1.0).astype(np.float32),
-        epipolar=np.nan_to_num(epipolar, nan=0.0),
-        visible=(photometric.inside(target, height, width) & finite).astype(np.float32),
-    )
+    """Factors for one flow leaving 8-bit grey image ``a`` (:class:`ConfidenceScorer` for many)."""
+    return ConfidenceScorer(gray_a, gray_b, fundamental_ab, config).factors(flow_ab, flow_ba)

@@ -56,9 +56,13 @@ def local_statistics(image: np.ndarray, window: int) -> tuple[np.ndarray, np.nda
     return mean, variance
 
 
-def normalised_cross_correlation(a: np.ndarray, b: np.ndarray, window: int) -> np.ndarray:
-    """Zero-mean NCC in ``[-1, 1]`` of two aligned float32 images over each window."""
-    mean_a, var_a = local_statistics(a, window)
+def normalised_cross_correlation(a: np.ndarray, b: np.ndarray, window: int,
+                                 statistics_a: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Zero-mean NCC in ``[-1, 1]`` of two aligned float32 images over each window.
+
+    ``statistics_a``: ``local_statistics(a, window)`` where the caller already has it.
+    """
+    mean_a, var_a = local_statistics(a, window) if statistics_a is None else statistics_a
     mean_b, var_b = local_statistics(b, window)
     covariance = cv2.blur(a * b, (window, window)) - mean_a * mean_b
     variance_product = var_a * var_b
@@ -70,4 +74,5 @@ def normalised_cross_correlation(a: np.ndarray, b: np.ndarray, window: int) -> n
 def round_trip_error(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     """Forward-backward error ``|Y_ab(p) + Y_ba(p + Y_ab(p))|`` in pixels, ``(H, W)``."""
     height, width = flow_ab.shape[:2]
-    return np.linalg.norm(flow_ab + sample(flow_ba, pixel_grid(height, width) + flow_ab), axis=-1)
+    difference = flow_ab + sample(flow_ba, pixel_grid(height, width) + flow_ab)
+    return np.sqrt(np.square(difference[..., 0]) + np.square(difference[..., 1]))

@@ -7,7 +7,9 @@ For each homography hypothesis ``H`` (``p_b ~ H p_a``):
   ``I_a`` to ``W``, small once the pre-warp is locally right;
 * compose: ``Y(p) = H (p + u(p)) - p``, and the same from ``b`` to ``a`` with ``H^{-1}``.
 
-Every hypothesis gives a candidate flow both ways. Each pixel takes the candidate with
+Every hypothesis gives a candidate flow both ways. The two directions are independent
+until the choice, so each direction's DIS runs, and each side's score is taken, in a
+thread of its own (numpy and OpenCV release the GIL); the result does not depend on it. Each pixel takes the candidate with
 the highest selection score, the confidence (:mod:`.confidence`, texture left out as it
 does not depend on the candidate) box-averaged over ``selection_window`` so that
 regions choose together rather than single pixels by chance. The forward-backward
@@ -19,12 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
 
 from dtvsfm_jax.flow import photometric
-from dtvsfm_jax.flow.confidence import ConfidenceConfig, confidence_factors
+from dtvsfm_jax.flow.confidence import ConfidenceConfig, ConfidenceScorer
 
 #: Largest condition number of a homography that is still used (and inverted).
 MAX_HOMOGRAPHY_CONDITION = 1e8
@@ -47,10 +50,11 @@ class PrewarpRefinementConfig:
 
 def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``H`` applied to pixel positions ``(..., 2)`` (float32 out)."""
-    homogeneous = points.astype(np.float64) @ H[:, :2].T + H[:, 2]
-    w = homogeneous[..., 2:]
+    x = points[..., 0].astype(np.float64)
+    y = points[..., 1].astype(np.float64)
+    u, v, w = (H[i, 0] * x + H[i, 1] * y + H[i, 2] for i in range(3))
     w = np.where(np.abs(w) < MIN_HOMOGENEOUS_W, MIN_HOMOGENEOUS_W, w)
-    return (homogeneous[..., :2] / w).astype(np.float32)
+    return np.stack([u / w, v / w], axis=-1).astype(np.float32)
 
 
 def usable_homographies(hypotheses: list[np.ndarray]) -> list[np.ndarray]:
@@ -64,27 +68,30 @@ class PrewarpRefinement:
     def __init__(self, config: PrewarpRefinementConfig, confidence: ConfidenceConfig):
         self.config = config
         self.confidence = confidence
-        self.dis = cv2.DISOpticalFlow_create(config.dis_preset)
+        self.dis = {side: cv2.DISOpticalFlow_create(config.dis_preset) for side in "rs"}
 
-    def under_homography(self, gray_a: np.ndarray, gray_b: np.ndarray, H: np.ndarray) -> np.ndarray:
-        """``Y(p) = H (p + u(p)) - p`` with ``u`` the DIS flow from ``a`` to ``b(H .)``."""
+    def under_homography(self, side: str, gray_a: np.ndarray, gray_b: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """``Y(p) = H (p + u(p)) - p`` with ``u`` the DIS flow from ``a`` to ``b(H .)`` (``a`` is view ``side``)."""
         height, width = gray_a.shape
         prewarped = cv2.warpPerspective(gray_b, H, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_REPLICATE)
-        residual = self.dis.calc(gray_a, prewarped, None)
+        residual = self.dis[side].calc(gray_a, prewarped, None)
         grid = photometric.pixel_grid(height, width)
         return apply_homography(H, grid + residual) - grid
 
-    def selection_score(self, gray_a, gray_b, flow_ab, flow_ba, fundamental_ab) -> np.ndarray:
-        factors = confidence_factors(gray_a, gray_b, flow_ab, flow_ba, fundamental_ab, self.confidence)
+    def selection_score(self, scorer: ConfidenceScorer, flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
+        factors = scorer.factors(flow_ab, flow_ba)
         score = factors.forward_backward * factors.photometric * factors.epipolar * factors.visible
         window = (self.config.selection_window, self.config.selection_window)
         return cv2.blur(score, window)
 
-    def candidates(self, gray_r: np.ndarray, gray_s: np.ndarray, hypotheses: list[np.ndarray]):
-        """Candidate flow pairs ``(flow_r2s, flow_s2r)``, one per usable hypothesis (lazily)."""
+    def candidates(self, pool: ThreadPoolExecutor, gray_r: np.ndarray, gray_s: np.ndarray,
+                   hypotheses: list[np.ndarray]):
+        """Candidate flow pairs ``(flow_r2s, flow_s2r)``, one per usable hypothesis (lazily), both ways at once."""
         for H in usable_homographies(hypotheses):
-            yield self.under_homography(gray_r, gray_s, H), self.under_homography(gray_s, gray_r, np.linalg.inv(H))
+            forward = pool.submit(self.under_homography, "r", gray_r, gray_s, H)
+            backward = pool.submit(self.under_homography, "s", gray_s, gray_r, np.linalg.inv(H))
+            yield forward.result(), backward.result()
 
     def __call__(self, gray_r: np.ndarray, gray_s: np.ndarray, hypotheses: list[np.ndarray],
                  fundamental: np.ndarray | None = None,
@@ -95,16 +102,24 @@ class PrewarpRefinement:
         ``initial`` is an earlier choice that competes as one more candidate pair.
         """
         height, width = gray_r.shape
-        fundamentals = {"r": fundamental, "s": None if fundamental is None else fundamental.T}
+        scorers = {"r": ConfidenceScorer(gray_r, gray_s, fundamental, self.confidence),
+                   "s": ConfidenceScorer(gray_s, gray_r, None if fundamental is None else fundamental.T,
+                                         self.confidence)}
         best_flow = {side: np.zeros((height, width, 2), np.float32) for side in "rs"}
         best_score = {side: np.full((height, width), -np.inf, np.float32) for side in "rs"}
-        candidates = itertools.chain([initial] if initial is not None else [],
-                                     self.candidates(gray_r, gray_s, hypotheses))
-        for flow_r2s, flow_s2r in candidates:
-            flow = {"r": flow_r2s, "s": flow_s2r}
-            for side, other, gray_a, gray_b in (("r", "s", gray_r, gray_s), ("s", "r", gray_s, gray_r)):
-                score = self.selection_score(gray_a, gray_b, flow[side], flow[other], fundamentals[side])
-                better = score > best_score[side]
-                best_score[side] = np.where(better, score, best_score[side])
-                best_flow[side] = np.where(better[..., None], flow[side], best_flow[side])
+
+        def keep_better(side: str, other: str, flow: dict) -> None:
+            score = self.selection_score(scorers[side], flow[side], flow[other])
+            better = score > best_score[side]
+            best_score[side] = np.where(better, score, best_score[side])
+            best_flow[side] = np.where(better[..., None], flow[side], best_flow[side])
+
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            candidates = itertools.chain([initial] if initial is not None else [],
+                                         self.candidates(pool, gray_r, gray_s, hypotheses))
+            for flow_r2s, flow_s2r in candidates:
+                flow = {"r": flow_r2s, "s": flow_s2r}
+                both = [pool.submit(keep_better, side, other, flow) for side, other in (("r", "s"), ("s", "r"))]
+                for done in both:
+                    done.result()
         return best_flow["r"], best_flow["s"]

@@ -96,12 +96,28 @@ def sampson_distance(fundamental: np.ndarray, points_r: np.ndarray, points_s: np
 
     ``d = |x_s^T F x_r| / sqrt((F x_r)_1^2 + (F x_r)_2^2 + (F^T x_s)_1^2 + (F^T x_s)_2^2)``.
     """
-    x_r = np.concatenate([points_r, np.ones_like(points_r[..., :1])], axis=-1).astype(np.float64)
-    x_s = np.concatenate([points_s, np.ones_like(points_s[..., :1])], axis=-1).astype(np.float64)
-    F_x_r = x_r @ fundamental.T
-    Ft_x_s = x_s @ fundamental
-    algebraic = np.sum(x_s * F_x_r, axis=-1)
-    norm_sq = F_x_r[..., 0] ** 2 + F_x_r[..., 1] ** 2 + Ft_x_s[..., 0] ** 2 + Ft_x_s[..., 1] ** 2
+    return sampson_distance_to_lines(fundamental, epipolar_lines(fundamental, points_r), points_s)
+
+
+def epipolar_lines(fundamental: np.ndarray, points_r: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` float64 lines ``l = F (x_r, y_r, 1)`` in the second image of points ``(..., 2)``."""
+    x = points_r[..., 0].astype(np.float64)
+    y = points_r[..., 1].astype(np.float64)
+    return np.stack([fundamental[i, 0] * x + fundamental[i, 1] * y + fundamental[i, 2] for i in range(3)], axis=-1)
+
+
+def sampson_distance_to_lines(fundamental: np.ndarray, lines: np.ndarray, points_s: np.ndarray) -> np.ndarray:
+    """:func:`sampson_distance` of ``points_s`` ``(..., 2)`` given their partners' :func:`epipolar_lines`.
+
+    The lines depend only on the first image's points, so a caller scoring many
+    candidate matches of the same pixels computes them once.
+    """
+    x = points_s[..., 0].astype(np.float64)
+    y = points_s[..., 1].astype(np.float64)
+    algebraic = lines[..., 0] * x + lines[..., 1] * y + lines[..., 2]
+    back_1 = fundamental[0, 0] * x + fundamental[1, 0] * y + fundamental[2, 0]
+    back_2 = fundamental[0, 1] * x + fundamental[1, 1] * y + fundamental[2, 1]
+    norm_sq = lines[..., 0] ** 2 + lines[..., 1] ** 2 + back_1 ** 2 + back_2 ** 2
     return np.abs(algebraic) / np.sqrt(np.maximum(norm_sq, np.finfo(np.float64).tiny))
 
 
