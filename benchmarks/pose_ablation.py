@@ -33,8 +33,10 @@ post-flow stages are run in every configuration of the table:
   where the true flow leaves the other view), the weights a perfect induced flow would give
   (the RANSAC sample and the mask see them too: a generous ceiling);
 
-and, in the same run, baselines that need no flow: SIFT (4096, ratio 0.8) with OpenCV's
-essential-matrix RANSAC and with USAC_MAGSAC, and SIFT with poselib where it is installed.
+and, in the same run, baselines that need no flow: SIFT (4096, ratio 0.8) and XFeat (4096
+keypoints, mutual nearest neighbours; :mod:`dtvsfm_jax.evaluation.xfeat_baseline`, where its
+weights are installed), each with OpenCV's essential-matrix RANSAC, with USAC_MAGSAC and
+with poselib where it is installed.
 Every row reports AUC@5/10/20 (percent, SuperGlue's ``pose_auc``), the mean and median
 rotation and translation-direction errors (degrees) and the failures (counted at 180
 degrees); the mean is dominated by the few pairs that fail, the median is not. The
@@ -56,8 +58,10 @@ import numpy as np
 from dtvsfm_jax.data.pairs_file import read_pairs
 from dtvsfm_jax.data.synthetic import SceneConfig, SyntheticPair, render_pair
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.evaluation.sift_baseline import SiftBaselineConfig, SiftEssentialBaseline
+from dtvsfm_jax.evaluation.xfeat_baseline import XFeatBaselineConfig, XFeatEssentialBaseline
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
@@ -219,14 +223,23 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
         add_row(f"{best_name}, 0 refinement iterations, oracle re-weighting", run_rows(unrefined, oracle_flows),
                 lambda p: p[1][0])
 
-    for label, method in (("SIFT + OpenCV RANSAC", "ransac"), ("SIFT + OpenCV USAC_MAGSAC", "usac_magsac"),
-                          ("SIFT + poselib", "poselib")):
-        if method == "poselib":
-            if importlib.util.find_spec("poselib") is None:
-                rows.append({"method": label, "unavailable": "poselib is not installed"})
-                print(f"  {label}: unavailable (poselib is not installed)")
-                continue
-        baseline = SiftEssentialBaseline(SiftBaselineConfig(essential=EssentialEstimatorConfig(method=method)))
+    baselines = [(f"{features} + {estimator}", features, method)
+                 for features in ("SIFT", "XFeat")
+                 for estimator, method in (("OpenCV RANSAC", "ransac"), ("OpenCV USAC_MAGSAC", "usac_magsac"),
+                                           ("poselib", "poselib"))]
+    for label, features, method in baselines:
+        if method == "poselib" and importlib.util.find_spec("poselib") is None:
+            rows.append({"method": label, "unavailable": "poselib is not installed"})
+            print(f"  {label}: unavailable (poselib is not installed)")
+            continue
+        essential = EssentialEstimatorConfig(method=method)
+        try:
+            baseline = (SiftEssentialBaseline(SiftBaselineConfig(essential=essential)) if features == "SIFT"
+                        else XFeatEssentialBaseline(XFeatBaselineConfig(essential=essential)))
+        except InputError as error:  # the XFeat weights are not installed
+            rows.append({"method": label, "unavailable": str(error)})
+            print(f"  {label}: unavailable ({error})")
+            continue
         estimates = [baseline(s.image_r, s.image_s, s.K_r, s.K_s) for s in samples]
         add_row(label, [None if e.failed else _errors(e.T_0to1, s.T_0to1) for e, s in zip(estimates, samples)],
                 lambda errors: errors)

@@ -16,6 +16,8 @@ from dtvsfm_jax.evaluation.plots import cumulative_curve, plot_cumulative_pose_e
 from dtvsfm_jax.evaluation.sequences import PairMotion, chain_relative_poses, relative_scale
 from dtvsfm_jax.evaluation.sift_baseline import SiftEssentialBaseline
 from dtvsfm_jax.evaluation.two_view_estimate import TimedEstimate
+from dtvsfm_jax.evaluation.xfeat_baseline import XFeatEssentialBaseline, xfeat_matches
+from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.metrics.pose import pose_auc, pose_error, pose_map
 from dtvsfm_jax.metrics.trajectory import absolute_trajectory_error
 
@@ -186,6 +188,20 @@ def test_sift_baseline_recovers_a_synthetic_pose_and_fails_on_flat_images():
     flat = np.full((96, 128, 3), 0.5, np.float32)
     failed = baseline(flat, flat, pair.K, pair.K)
     assert failed.failed and failed.failure_reason and failed.num_matches == 0
+
+
+def test_xfeat_baseline_recovers_a_synthetic_pose_at_a_size_it_must_resize():
+    try:
+        baseline = XFeatEssentialBaseline()
+    except InputError as error:
+        pytest.skip(f"XFeat weights absent ({error})")
+    pair = render_pair(5, SceneConfig(width=272, height=200))  # resized to 256 x 192 for the network
+    estimate = baseline(pair.image_r, pair.image_s, pair.K, pair.K)
+    assert not estimate.failed and estimate.num_inliers >= 20
+    errors = pose_error(estimate.T_0to1, pair.T_0to1, sign_ambiguous=False)
+    assert errors.rotation < 2.0 and errors.translation < 10.0
+    points_r, _ = xfeat_matches(baseline.variables, pair.image_r, pair.image_s)
+    assert points_r[:, 0].max() > 256 and points_r[:, 1].max() > 192  # scaled back to the input's pixels
 
 
 # ----------------------------------------------------------------------------- plots

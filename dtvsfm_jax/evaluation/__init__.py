@@ -9,5 +9,6 @@
 * :mod:`.sequences`: two-view poses of consecutive frames chained into a trajectory, the
   scale between pairs recovered from their depth maps, and its ATE.
 * :mod:`.sift_baseline`: the classical peer, SIFT matches + essential-matrix RANSAC.
+* :mod:`.xfeat_baseline`: the learned sparse peer, XFeat matches + the same estimator.
 * :mod:`.plots`: the cumulative pose-error curve as a PNG.
 """

@@ -83,8 +83,14 @@ class SiftEssentialBaseline:
 
     def __call__(self, image_r, image_s, K_r, K_s) -> SparsePoseEstimate:
         points_r, points_s = ratio_test_matches(image_r, image_s, self.config.max_features, self.config.ratio)
-        cv2.setRNGSeed(RANSAC_SEED)
-        estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=self.config.essential)
-        return SparsePoseEstimate(T_0to1=estimate.T_0to1, failed=not estimate.success,
-                                  failure_reason=None if estimate.success else estimate.message,
-                                  num_matches=len(points_r), num_inliers=estimate.num_inliers)
+        return pose_from_matches(points_r, points_s, K_r, K_s, self.config.essential)
+
+
+def pose_from_matches(points_r: np.ndarray, points_s: np.ndarray, K_r, K_s,
+                      essential: EssentialEstimatorConfig) -> SparsePoseEstimate:
+    """Step 3 of the module docstring on any sparse matches ``(M, 2)``, OpenCV's generator seeded first."""
+    cv2.setRNGSeed(RANSAC_SEED)
+    estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=essential)
+    return SparsePoseEstimate(T_0to1=estimate.T_0to1, failed=not estimate.success,
+                              failure_reason=None if estimate.success else estimate.message,
+                              num_matches=len(points_r), num_inliers=estimate.num_inliers)
