@@ -38,6 +38,14 @@ def pixel_grid(height: int, width: int) -> np.ndarray:
     return grid
 
 
+def homogeneous_transform(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` float64 ``M (x, y, 1)`` of pixel positions ``(..., 2)``, elementwise (no matmul of a
+    stacked array): a homography's image before the division, or a fundamental matrix's epipolar lines."""
+    x = points[..., 0].astype(np.float64)
+    y = points[..., 1].astype(np.float64)
+    return np.stack([matrix[i, 0] * x + matrix[i, 1] * y + matrix[i, 2] for i in range(3)], axis=-1)
+
+
 def sample(image: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at ``positions`` ``(H, W, 2)``, border replicated."""
     return cv2.remap(image, positions[..., 0], positions[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

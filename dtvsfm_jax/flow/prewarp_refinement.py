@@ -7,14 +7,16 @@ For each homography hypothesis ``H`` (``p_b ~ H p_a``):
   ``I_a`` to ``W``, small once the pre-warp is locally right;
 * compose: ``Y(p) = H (p + u(p)) - p``, and the same from ``b`` to ``a`` with ``H^{-1}``.
 
-Every hypothesis gives a candidate flow both ways. The two directions are independent
-until the choice, so each direction's DIS runs, and each side's score is taken, in a
-thread of its own (numpy and OpenCV release the GIL); the result does not depend on it. Each pixel takes the candidate with
+Every hypothesis gives a candidate flow both ways. Each pixel takes the candidate with
 the highest selection score, the confidence (:mod:`.confidence`, texture left out as it
 does not depend on the candidate) box-averaged over ``selection_window`` so that
 regions choose together rather than single pixels by chance. The forward-backward
 factor of a candidate is measured against the backward candidate of the same
 hypothesis.
+
+The two directions are independent until the choice, so each direction's DIS runs, and
+each side's score is taken, in a thread of its own (numpy and OpenCV release the GIL);
+the result does not depend on it.
 """
 
 from __future__ import annotations
@@ -50,11 +52,10 @@ class PrewarpRefinementConfig:
 
 def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``H`` applied to pixel positions ``(..., 2)`` (float32 out)."""
-    x = points[..., 0].astype(np.float64)
-    y = points[..., 1].astype(np.float64)
-    u, v, w = (H[i, 0] * x + H[i, 1] * y + H[i, 2] for i in range(3))
+    homogeneous = photometric.homogeneous_transform(H, points)
+    w = homogeneous[..., 2:]
     w = np.where(np.abs(w) < MIN_HOMOGENEOUS_W, MIN_HOMOGENEOUS_W, w)
-    return np.stack([u / w, v / w], axis=-1).astype(np.float32)
+    return (homogeneous[..., :2] / w).astype(np.float32)
 
 
 def usable_homographies(hypotheses: list[np.ndarray]) -> list[np.ndarray]:

@@ -31,6 +31,8 @@ import dataclasses
 import cv2
 import numpy as np
 
+from dtvsfm_jax.flow import photometric
+
 #: FLANN randomised kd-trees for descriptor search (ASIFT yields ~10^4 descriptors per image).
 FLANN_INDEX_KDTREE = 1
 FLANN_TREES = 4
@@ -101,9 +103,7 @@ def sampson_distance(fundamental: np.ndarray, points_r: np.ndarray, points_s: np
 
 def epipolar_lines(fundamental: np.ndarray, points_r: np.ndarray) -> np.ndarray:
     """``(..., 3)`` float64 lines ``l = F (x_r, y_r, 1)`` in the second image of points ``(..., 2)``."""
-    x = points_r[..., 0].astype(np.float64)
-    y = points_r[..., 1].astype(np.float64)
-    return np.stack([fundamental[i, 0] * x + fundamental[i, 1] * y + fundamental[i, 2] for i in range(3)], axis=-1)
+    return photometric.homogeneous_transform(fundamental, points_r)
 
 
 def sampson_distance_to_lines(fundamental: np.ndarray, lines: np.ndarray, points_s: np.ndarray) -> np.ndarray:
