@@ -9,7 +9,7 @@ import pytest
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.depth.epipolar import (epipolar_positions, inverse_depth_hypotheses, level_intrinsics,
                                        sample_epipolar_features)
-from dtvsfm_jax.depth.network import DepthNetConfig, EpipolarAttention
+from dtvsfm_jax.depth.network import DepthNetConfig, DepthNetwork, EpipolarAttention, normalised_convolution
 from dtvsfm_jax.depth.predict import (DEFAULT_CHECKPOINT, DepthModel, load_depth_model, predict_depth,
                                       predict_source_depth)
 from dtvsfm_jax.errors import InputError
@@ -111,17 +111,18 @@ def odd_pair():
 
 
 def _partly_unknown(depth):
-    """A WBA-like depth: the ground truth with unknown pixels (0 and NaN)."""
+    """A WBA-like depth and weight: the ground truth with unknown pixels (0 and NaN), weights in (0, 1]."""
     wba = np.array(depth, copy=True)
     wba[:5] = 0.0
     wba[6, 6] = np.nan
-    return wba
+    weight = np.where(np.isfinite(wba) & (wba > 0), np.linspace(0.1, 1.0, wba.size).reshape(wba.shape), 0.0)
+    return wba, weight
 
 
 def test_odd_sizes_give_positive_finite_depth_in_range(wba_model, odd_pair):
     config = wba_model.config
     depth = predict_depth(wba_model, odd_pair.image_r, odd_pair.image_s, odd_pair.K, odd_pair.K, odd_pair.T_0to1,
-                          _partly_unknown(odd_pair.depth_r))
+                          *_partly_unknown(odd_pair.depth_r))
     assert depth.shape == (ODD_HEIGHT, ODD_WIDTH) and depth.dtype == np.float32
     assert np.all(np.isfinite(depth))
     assert depth.min() >= config.min_depth * (1 - 1e-5) and depth.max() <= config.max_depth * (1 + 1e-5)
@@ -130,17 +131,55 @@ def test_odd_sizes_give_positive_finite_depth_in_range(wba_model, odd_pair):
 
 def test_predict_depth_normalises_the_translation_and_the_wba_depth(wba_model, odd_pair):
     """Scaling t and the WBA depth together changes nothing: both are divided by ||t||."""
-    wba = _partly_unknown(odd_pair.depth_r)
+    wba, weight = _partly_unknown(odd_pair.depth_r)
     T_scaled = odd_pair.T_0to1.copy()
     T_scaled[:3, 3] *= 3.0
     arguments = (wba_model, odd_pair.image_r, odd_pair.image_s, odd_pair.K, odd_pair.K)
-    depth = predict_depth(*arguments, odd_pair.T_0to1, wba)
-    np.testing.assert_allclose(predict_depth(*arguments, T_scaled, 3.0 * wba), depth, rtol=1e-4)
-    assert np.abs(predict_depth(*arguments, T_scaled, wba) - depth).max() > 1e-3  # the WBA input matters
+    depth = predict_depth(*arguments, odd_pair.T_0to1, wba, weight)
+    np.testing.assert_allclose(predict_depth(*arguments, T_scaled, 3.0 * wba, weight), depth, rtol=1e-4)
+    assert np.abs(predict_depth(*arguments, T_scaled, wba, weight) - depth).max() > 1e-3  # the WBA input matters
+    assert np.abs(predict_depth(*arguments, odd_pair.T_0to1, wba, 0.5 * weight) - depth).max() > 1e-3  # so does w
     with pytest.raises(InputError, match="zero translation"):
-        predict_depth(*arguments, np.eye(4), wba)
-    with pytest.raises(InputError, match="wba_depth"):
-        predict_depth(*arguments, odd_pair.T_0to1)
+        predict_depth(*arguments, np.eye(4), wba, weight)
+    with pytest.raises(InputError, match="pass wba_depth and wba_weight"):
+        predict_depth(*arguments, odd_pair.T_0to1, wba)
+    with pytest.raises(InputError, match=r"wba_weight must lie in \[0, 1\]"):
+        predict_depth(*arguments, odd_pair.T_0to1, wba, 2.0 * weight)
+    with pytest.raises(InputError, match="wba_weight must be"):
+        predict_depth(*arguments, odd_pair.T_0to1, wba, weight[1:])
+
+
+def test_normalised_convolution_is_the_weighted_block_mean_and_the_mean_weight():
+    u = jnp.array([[[0.2, 0.4, 0.9, 0.1], [0.6, 0.8, 0.3, 0.5]]])
+    weight = jnp.array([[[1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]]])
+    blocks = np.asarray(normalised_convolution(u, weight, 2))
+    assert blocks.shape == (1, 1, 2, 2)
+    np.testing.assert_allclose(blocks[0, 0, 0], [(0.2 + 0.5 * 0.6 + 0.5 * 0.8) / 2.0, 2.0 / 4], rtol=1e-6)
+    np.testing.assert_allclose(blocks[0, 0, 1], [0.0, 0.0])  # no observation: no depth, no support
+
+
+def test_the_gate_passes_the_wba_depth_on_observed_pixels_and_nothing_else(wba_model, odd_pair):
+    """Gate saturated open: observed pixels return the WBA depth; open or shut, unobserved pixels are the same."""
+    wba, weight = _partly_unknown(odd_pair.depth_r)
+    wba = np.clip(np.nan_to_num(wba), 0.0, wba_model.config.max_depth)
+    network = DepthNetwork(wba_model.config)
+    T = odd_pair.T_0to1.copy()
+    T[:3, 3] /= np.linalg.norm(T[:3, 3])
+    inputs = [jnp.asarray(x, jnp.float32)[None]
+              for x in (odd_pair.image_r, odd_pair.image_s, odd_pair.K, odd_pair.K, T, wba, weight)]
+
+    def depth_with_gate_bias(bias):
+        params = jax.tree.map(lambda x: x, wba_model.params)
+        gate = params["params"]["head_gate"]
+        params["params"]["head_gate"] = {"kernel": jnp.zeros_like(gate["kernel"]), "bias": jnp.full_like(gate["bias"],
+                                                                                                      bias)}
+        return np.asarray(network.apply(params, *inputs)[0])
+
+    open_, shut = depth_with_gate_bias(40.0), depth_with_gate_bias(-40.0)
+    observed = weight > 0
+    np.testing.assert_allclose(open_[observed], np.maximum(wba[observed], wba_model.config.min_depth), rtol=1e-4)
+    np.testing.assert_array_equal(open_[~observed], shut[~observed])
+    assert np.abs(shut[observed] - wba[observed]).max() > 1e-2  # shut, the network's own estimate
 
 
 @pytest.fixture(scope="module")

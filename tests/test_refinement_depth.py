@@ -31,19 +31,21 @@ def tiny_model():
 
 
 def test_network_depths_are_those_of_predict_depth_in_the_unit_of_t(tiny_model):
-    """Both views' depths equal the entry points' for a pose with ||t|| = 3 and WBA depths in the unit of t = 1."""
+    """Both views' depths equal the entry points' for a pose with ||t|| = 3 and WBA depths in the unit of that t."""
     pair = render_pair(5, SceneConfig(width=37, height=29))
     T = pair.T_0to1.copy()
     T[:3, 3] *= 3.0 / np.linalg.norm(T[:3, 3])
-    wba_r = np.where(np.arange(37)[None, :] > 10, pair.depth_r, 0.0).astype(np.float32)  # unit ||t|| = 1
-    wba_s = np.where(np.arange(29)[:, None] > 5, pair.depth_s, 0.0).astype(np.float32)
+    wba_r = np.where(np.arange(37)[None, :] > 10, 3.0 * pair.depth_r, 0.0).astype(np.float32)  # unit ||t|| = 3
+    wba_s = np.where(np.arange(29)[:, None] > 5, 3.0 * pair.depth_s, 0.0).astype(np.float32)
+    weight_r, weight_s = (np.where(wba > 0, 0.7, 0.0).astype(np.float32) for wba in (wba_r, wba_s))
     inputs = DepthNetworkInputs(TINY_NETWORK, tiny_model.params, jnp.asarray(pair.image_r), jnp.asarray(pair.image_s))
     depth_r, depth_s = jax.jit(network_depths)(
         inputs, jnp.asarray(T, jnp.float32), jnp.asarray(pair.K, jnp.float32),
-        jnp.asarray(pair.K, jnp.float32), jnp.asarray(wba_r), jnp.asarray(wba_s))
+        jnp.asarray(pair.K, jnp.float32), (jnp.asarray(wba_r), jnp.asarray(weight_r)),
+        (jnp.asarray(wba_s), jnp.asarray(weight_s)))
     arguments = (tiny_model, pair.image_r, pair.image_s, pair.K, pair.K, T)
-    np.testing.assert_allclose(depth_r, predict_depth(*arguments, 3.0 * wba_r), rtol=1e-4)
-    np.testing.assert_allclose(depth_s, predict_source_depth(*arguments, 3.0 * wba_s), rtol=1e-4)
+    np.testing.assert_allclose(depth_r, predict_depth(*arguments, wba_r, weight_r), rtol=1e-4)
+    np.testing.assert_allclose(depth_s, predict_source_depth(*arguments, wba_s, weight_s), rtol=1e-4)
     assert np.abs(np.asarray(depth_r) - np.asarray(depth_s)).max() > 1e-2  # two views, two depths
 
 
@@ -79,7 +81,9 @@ def test_network_depths_gradient_matches_finite_differences(tiny_model, x64):
     params64 = jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), tiny_model.params)
     images = jnp.asarray(pair.image_r, jnp.float64), jnp.asarray(pair.image_s, jnp.float64)
     K, T = jnp.asarray(pair.K, jnp.float64), jnp.asarray(pair.T_0to1, jnp.float64)
-    wba_r, wba_s = jnp.asarray(pair.depth_r, jnp.float64), jnp.asarray(pair.depth_s, jnp.float64)
+    weight = jnp.linspace(0.0, 1.0, pair.depth_r.size).reshape(pair.depth_r.shape)
+    wba_r = jnp.asarray(pair.depth_r, jnp.float64), weight
+    wba_s = jnp.asarray(pair.depth_s, jnp.float64), weight[::-1]
 
     def loss(scale):
         inputs = DepthNetworkInputs(TINY_NETWORK, jax.tree.map(lambda p: scale * p, params64), *images)

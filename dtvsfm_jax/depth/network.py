@@ -34,10 +34,28 @@ pose ``T = [R | t]`` (``X_s = R X_r + t``) with ``||t|| = 1``:
    with ``u_hat`` upsampled to input resolution, so the attention's estimate is the
    starting point and the decoder refines it.
 
-Optional WBA-depth input (``use_wba_depth``): two channels at input resolution, the
-normalised inverse depth ``(1/z_wba - rho_far) / (rho_near - rho_far)`` clipped to
-``[0, 1]`` and a validity mask (``z_wba`` finite and positive); invalid pixels read 0
-in both.
+Depth completion (``use_wba_depth``). The network then also takes the WBA depth
+``z_wba`` of the reference view and its per-pixel weight ``w`` in ``[0, 1]`` (the
+bundle adjustment's ``mask * confidence``; 0 where the WBA did not observe the pixel)
+and completes it:
+
+- Inputs. ``u_wba = (1/z_wba - rho_far) / (rho_near - rho_far)`` clipped to ``[0, 1]``
+  and ``w`` (both 0 where unobserved) enter the head at input resolution. At every
+  decoder level ``l`` (stride ``2^l``) the decoder also sees their normalised
+  convolution over ``2^l x 2^l`` blocks, ``W_l = mean(w)`` and
+  ``U_l = sum(w u_wba) / sum(w)`` (0 where the block holds no observation): a coarse
+  dense WBA inverse depth with its support, which carries the observed depth into the
+  holes; where a hole is wider than the coarsest block, the epipolar attention's
+  estimate is all the decoder has.
+- Output, a gated residual on the normalised inverse depth::
+
+      u = g u_wba + (1 - g) u_net,    g = [w > 0] sigmoid(gamma),
+
+  ``u_net`` being the plain network's output above (the decoder's dense estimate) and
+  ``gamma`` a second head whose bias starts at :data:`INITIAL_GATE_LOGIT`. Where the
+  WBA observed a pixel, the output starts at the WBA depth and departs from it only as
+  far as training shows the WBA there to be wrong (low weights, occlusion edges); where
+  it did not, the output is the network's.
 
 Scale: depths (hypotheses, output, WBA input) are in the unit of ``||t||``; the network
 expects ``||t|| = 1`` (:mod:`dtvsfm_jax.depth.predict` normalises the pose).
@@ -64,6 +82,8 @@ INITIAL_TEMPERATURE = 10.0
 NORM_FLOOR = 1e-12
 #: Attention logit of an invalid sample (finite, so a pixel with none valid stays finite).
 MASKED_LOGIT = -1e9
+#: Initial gate logit of the completion output (sigmoid(3) = 0.95: observed pixels start at the WBA depth).
+INITIAL_GATE_LOGIT = 3.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +99,8 @@ class DepthNetConfig:
       attention_channels: width ``C`` of queries, keys and values.
       num_depths: number ``D`` of depth hypotheses.
       min_depth, max_depth: hypothesis and output range, in units of ``||t||``.
-      use_wba_depth: take the WBA depth as an extra input.
+      use_wba_depth: complete the WBA depth (module docstring): take the WBA depth and
+        its weight as inputs.
     """
 
     encoder_channels: tuple[int, ...] = (16, 24, 32)
@@ -149,6 +170,21 @@ def normalised_inverse_depth(depth: jnp.ndarray, config: DepthNetConfig):
     return jnp.where(valid, u, 0.0), valid.astype(depth.dtype)
 
 
+def normalised_convolution(u: jnp.ndarray, weight: jnp.ndarray, stride: int) -> jnp.ndarray:
+    """``(B, h, w, 2)``: per ``stride x stride`` block ``sum(w u) / sum(w)`` (0 without weight) and ``mean(w)``.
+
+    ``u`` and ``weight`` are ``(B, H, W)`` with ``H`` and ``W`` multiples of ``stride``.
+    """
+    batch, height, width = u.shape
+
+    def block_sum(x):
+        return x.reshape(batch, height // stride, stride, width // stride, stride).sum(axis=(2, 4))
+
+    total = block_sum(weight)
+    mean_u = block_sum(weight * u) / jnp.where(total > 0, total, 1.0)
+    return jnp.stack([jnp.where(total > 0, mean_u, 0.0), total / stride**2], axis=-1)
+
+
 class Encoder(nn.Module):
     """The shared encoder; returns the features of levels ``1..L`` (strides ``2, 4, ...``)."""
 
@@ -202,19 +238,21 @@ class EpipolarAttention(nn.Module):
 class DepthNetwork(nn.Module):
     """Reference-view depth ``(B, H, W)`` from ``(B, H, W, 3)`` images, ``(B, 3, 3)`` intrinsics and ``(B, 4, 4)`` poses.
 
-    ``wba_depth`` ``(B, H, W)`` is required when ``config.use_wba_depth`` and ignored
-    otherwise. Depth is in units of ``||t||`` (the pose must have ``||t|| = 1``).
+    ``wba_depth`` and ``wba_weight`` ``(B, H, W)`` (0 = unobserved) are required when
+    ``config.use_wba_depth`` and ignored otherwise. Depth is in units of ``||t||`` (the
+    pose must have ``||t|| = 1``, and so must the WBA depth's unit).
     """
 
     config: DepthNetConfig
 
     @nn.compact
-    def __call__(self, image_r, image_s, K_r, K_s, T, wba_depth=None):
+    def __call__(self, image_r, image_s, K_r, K_s, T, wba_depth=None, wba_weight=None):
         config = self.config
         batch, height, width = image_r.shape[:3]
         multiple = 2**config.num_levels
         pad = ((0, 0), (0, -height % multiple), (0, -width % multiple), (0, 0))
         images = jnp.pad(jnp.concatenate([image_r, image_s], axis=0), pad, mode="edge")
+        padded_size = images.shape[1:3]
         encoded = Encoder(config.encoder_channels, name="encoder")(images)
         features_r = [f[:batch] for f in encoded]
         level_a = config.attention_level - 1
@@ -223,26 +261,37 @@ class DepthNetwork(nn.Module):
         rho_far, rho_near = config.inverse_depth_range
         u_hat = jnp.clip((rho_hat - rho_far) / (rho_near - rho_far), LOGIT_MARGIN, 1.0 - LOGIT_MARGIN)
 
+        if config.use_wba_depth:
+            if wba_depth is None or wba_weight is None:
+                raise InputError("this depth network completes the WBA depth; pass wba_depth and wba_weight")
+            u_wba, observed = normalised_inverse_depth(wba_depth, config)
+            weight = jnp.where(observed > 0, jnp.clip(wba_weight, 0.0, 1.0), 0.0)
+            padded_u, padded_weight = (jnp.pad(x, pad[:3]) for x in (u_wba, weight))
+
         x = None
         for level in range(config.num_levels, 0, -1):
             skip = features_r[level - 1]
             parts = [skip] if x is None else [skip, _resize(x, *skip.shape[1:3])]
             if level - 1 == level_a:
                 parts += [output, u_hat[..., None], visible[..., None]]
+            if config.use_wba_depth:
+                parts.append(normalised_convolution(padded_u, padded_weight, 2**level))
             x = _activate(_conv(config.decoder_channels[level - 1], name=f"decoder{level}_a")(
                 jnp.concatenate(parts, axis=-1)))
             x = _activate(_conv(config.decoder_channels[level - 1], name=f"decoder{level}_b")(x))
 
-        padded_size = images.shape[1:3]
         parts = [_resize(x, *padded_size)[:, :height, :width], image_r]
         if config.use_wba_depth:
-            if wba_depth is None:
-                raise InputError("this depth network takes the WBA depth as input; pass wba_depth")
-            parts += [c[..., None] for c in normalised_inverse_depth(wba_depth, config)]
+            parts += [u_wba[..., None], weight[..., None]]
         x = _activate(_conv(config.decoder_channels[0], name="head_conv")(jnp.concatenate(parts, axis=-1)))
         residual = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros, name="head_out")(x)[..., 0]
         # u_hat lives on the padded level grid: resize to the padded input, then crop.
         u_hat_full = jnp.clip(_resize(u_hat[..., None], *padded_size)[:, :height, :width, 0],
                               LOGIT_MARGIN, 1.0 - LOGIT_MARGIN)
         u = jax.nn.sigmoid(jnp.log(u_hat_full) - jnp.log1p(-u_hat_full) + residual)
+        if config.use_wba_depth:
+            gate_logit = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros,
+                                 bias_init=nn.initializers.constant(INITIAL_GATE_LOGIT), name="head_gate")(x)[..., 0]
+            gate = jnp.where(weight > 0, jax.nn.sigmoid(gate_logit), 0.0)
+            u = gate * u_wba + (1.0 - gate) * u
         return 1.0 / (rho_far + u * (rho_near - rho_far))

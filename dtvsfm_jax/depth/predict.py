@@ -69,8 +69,11 @@ def load_depth_model(path=DEFAULT_CHECKPOINT) -> DepthModel:
 @functools.lru_cache(maxsize=8)
 def _jitted_apply(config: DepthNetConfig):
     network = DepthNetwork(config)
-    return jax.jit(lambda params, image_r, image_s, K_r, K_s, T, wba: network.apply(
-        params, image_r[None], image_s[None], K_r[None], K_s[None], T[None], None if wba is None else wba[None])[0])
+    def apply(params, image_r, image_s, K_r, K_s, T, wba_depth, wba_weight):
+        batched = (None, None) if wba_depth is None else (wba_depth[None], wba_weight[None])
+        return network.apply(params, image_r[None], image_s[None], K_r[None], K_s[None], T[None], *batched)[0]
+
+    return jax.jit(apply)
 
 
 def _pose(T_0to1) -> np.ndarray:
@@ -81,7 +84,22 @@ def _pose(T_0to1) -> np.ndarray:
     return T
 
 
-def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, wba_depth=None) -> np.ndarray:
+def _wba_inputs(wba_depth, wba_weight, shape, norm: float):
+    """The completion network's ``(depth / norm, weight)`` float32, 0 where unknown; InputError on bad input."""
+    if wba_depth is None or wba_weight is None:
+        raise InputError("this depth network completes the WBA depth; pass wba_depth and wba_weight")
+    depth, weight = (np.asarray(x, dtype=np.float32) for x in (wba_depth, wba_weight))
+    for name, x in (("wba_depth", depth), ("wba_weight", weight)):
+        if x.shape != shape:
+            raise InputError(f"{name} must be {shape}, got shape {x.shape}")
+    known = np.isfinite(depth) & (depth > 0) & np.isfinite(weight) & (weight > 0)
+    if np.any(weight[np.isfinite(weight)] > 1.0 + 1e-6) or np.any(weight[np.isfinite(weight)] < 0.0):
+        raise InputError("wba_weight must lie in [0, 1] (the WBA weight mask * confidence)")
+    return np.where(known, depth / norm, 0.0).astype(np.float32), np.where(known, weight, 0.0).astype(np.float32)
+
+
+def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, wba_depth=None,
+                  wba_weight=None) -> np.ndarray:
     """Depth ``(H, W)`` float32 of the reference image, in units of ``||t|| = 1``.
 
     Args:
@@ -90,9 +108,10 @@ def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, w
       K_r, K_s: ``(3, 3)`` intrinsics with positive focal lengths.
       T_0to1: ``(4, 4)`` reference-to-source pose (``X_s = R X_r + t``); any non-zero
         ``||t||``, normalised here.
-      wba_depth: ``(H, W)`` reference depth from the bundle adjustment, in the unit of
-        the given ``t`` (0, NaN or inf = unknown); used only by a network configured
-        with ``use_wba_depth`` (and then required).
+      wba_depth, wba_weight: ``(H, W)`` reference depth from the bundle adjustment, in the
+        unit of the given ``t`` (0, NaN or inf = unknown), and its weight in ``[0, 1]``
+        (the result's ``mask_r * confidence_r``); used only by a completion network
+        (``use_wba_depth``), and then required.
 
     Returns:
       Positive, finite depth (z) in ``[min_depth, max_depth]`` of the network's config.
@@ -105,24 +124,20 @@ def predict_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, w
         raise InputError("T_0to1 has a zero translation: two-view depth is undefined without a baseline")
     T[:3, 3] /= norm
     config = model_state.config
-    wba = None
+    wba = (None, None)
     if config.use_wba_depth:
-        if wba_depth is None:
-            raise InputError("this depth network takes the WBA depth as input; pass wba_depth")
-        wba = np.asarray(wba_depth, dtype=np.float32)
-        if wba.shape != image_r.shape[:2]:
-            raise InputError(f"wba_depth must be {image_r.shape[:2]}, got shape {wba.shape}")
-        wba = np.where(np.isfinite(wba), wba / norm, 0.0).astype(np.float32)
+        wba = _wba_inputs(wba_depth, wba_weight, image_r.shape[:2], norm)
     depth = _jitted_apply(config)(model_state.params, image_r, image_s, K_r.astype(np.float32),
-                                  K_s.astype(np.float32), T.astype(np.float32), wba)
+                                  K_s.astype(np.float32), T.astype(np.float32), *wba)
     return np.asarray(depth, dtype=np.float32)
 
 
-def predict_source_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, wba_depth_s=None) -> np.ndarray:
+def predict_source_depth(model_state: DepthModel, image_r, image_s, K_r, K_s, T_0to1, wba_depth_s=None,
+                         wba_weight_s=None) -> np.ndarray:
     """Depth ``(H, W)`` of the *source* image, in units of ``||t|| = 1``: the swapped call.
 
-    ``predict_depth(model_state, image_s, image_r, K_s, K_r, T_0to1^{-1}, wba_depth_s)``;
+    ``predict_depth(model_state, image_s, image_r, K_s, K_r, T_0to1^{-1}, wba_depth_s, wba_weight_s)``;
     ``wba_depth_s`` is the source view's WBA depth in the unit of the given ``t``.
     """
     T_1to0 = np.asarray(se3_inverse(jnp.asarray(_pose(T_0to1))))
-    return predict_depth(model_state, image_s, image_r, K_s, K_r, T_1to0, wba_depth_s)
+    return predict_depth(model_state, image_s, image_r, K_s, K_r, T_1to0, wba_depth_s, wba_weight_s)

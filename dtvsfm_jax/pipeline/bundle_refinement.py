@@ -201,12 +201,11 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
         if depth_network is None:
             return site_depth_r, site_depth_s
 
-        def observed_wba_depth(site_depth, weight):  # the network's optional WBA input; 0 = unknown
-            return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0)
+        def observed_wba(site_depth, weight):  # a completion network's input; 0 = unknown
+            return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0), weight
 
-        depth_r, depth_s = network_depths(depth_network, T, K_r, K_s,
-                                          observed_wba_depth(site_depth_r, forward.weight),
-                                          observed_wba_depth(site_depth_s, backward.weight))
+        depth_r, depth_s = network_depths(depth_network, T, K_r, K_s, observed_wba(site_depth_r, forward.weight),
+                                          observed_wba(site_depth_s, backward.weight))
 
         def at_sites(depth, sites):
             extra_depth, inside = bilinear_sample(depth, sites[0][n_dense:])

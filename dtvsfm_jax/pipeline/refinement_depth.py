@@ -15,9 +15,9 @@ each view. That depth comes from one of two sources (``RefinementConfig.depth``)
 Scale: ``T``'s translation is normalised to ``||t|| = 1`` and the network returns depth
 in that unit, the unit of the WBA depth; the source view's depth comes from the swapped
 call (images and intrinsics swapped, ``T^{-1}``), as
-:func:`dtvsfm_jax.depth.predict.predict_source_depth` computes it. A network trained
-with ``use_wba_depth`` is fed the WBA depth of the pixels with a positive initial weight
-(0, "unknown", elsewhere). Pure JAX; jit, vmap and grad safe.
+:func:`dtvsfm_jax.depth.predict.predict_source_depth` computes it. A completion network
+(``use_wba_depth``) is fed the previous round's WBA depth and the round-0 weight of each
+pixel (0, "unknown", where that weight is 0). Pure JAX; jit, vmap and grad safe.
 """
 
 from __future__ import annotations
@@ -51,13 +51,14 @@ jax.tree_util.register_dataclass(DepthNetworkInputs, data_fields=["params", "ima
 
 
 def network_depths(inputs: DepthNetworkInputs, T: jnp.ndarray, K_r: jnp.ndarray, K_s: jnp.ndarray,
-                   wba_depth_r: jnp.ndarray | None = None,
-                   wba_depth_s: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
+                   wba_r: tuple[jnp.ndarray, jnp.ndarray] | None = None,
+                   wba_s: tuple[jnp.ndarray, jnp.ndarray] | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The network's depth ``(H, W)`` of the reference and the source view at pose ``T``.
 
     ``T`` maps the reference camera to the source camera; any non-zero ``||t||`` (it is
-    normalised, and the depths are in units of ``||t|| = 1``). ``wba_depth_*`` (in the
-    same unit, 0 = unknown) are used only by a network with ``use_wba_depth``.
+    normalised, and the depths are in units of ``||t|| = 1``). ``wba_*`` are each view's
+    ``(WBA depth in the unit of T's t, WBA weight)`` (0 = unknown), used only by a
+    completion network (``use_wba_depth``); the depth is divided by ``||t||`` here.
     """
     network = DepthNetwork(inputs.config)
     norm = jnp.linalg.norm(T[:3, 3])
@@ -65,9 +66,10 @@ def network_depths(inputs: DepthNetworkInputs, T: jnp.ndarray, K_r: jnp.ndarray,
     use_wba = inputs.config.use_wba_depth
 
     def depth(image_a, image_b, K_a, K_b, T_ab, wba):
+        batched = (wba[0][None] / norm, wba[1][None]) if use_wba else (None, None)
         return network.apply(inputs.params, image_a[None], image_b[None], K_a[None], K_b[None], T_ab[None],
-                             wba[None] if use_wba else None)[0]
+                             *batched)[0]
 
-    depth_r = depth(inputs.image_r, inputs.image_s, K_r, K_s, T_unit, wba_depth_r)
-    depth_s = depth(inputs.image_s, inputs.image_r, K_s, K_r, se3_inverse(T_unit), wba_depth_s)
+    depth_r = depth(inputs.image_r, inputs.image_s, K_r, K_s, T_unit, wba_r)
+    depth_s = depth(inputs.image_s, inputs.image_r, K_s, K_r, se3_inverse(T_unit), wba_s)
     return depth_r, depth_s

@@ -13,14 +13,23 @@ the ground-truth pose with its translation normalised, ``t / ||t||``, and the
 ground-truth depth is divided by ``||t||``: the network predicts depth in units of the
 baseline, as :func:`dtvsfm_jax.depth.predict.predict_depth` returns it.
 
-Loss: the L1 depth loss of the paper (Sec. III-C), over the pixels with a ground-truth
-depth (finite and positive; every pixel of a synthetic scene)::
+Loss, over the pixels with a ground-truth depth (finite and positive; every pixel of a
+synthetic scene), with ``Z*`` the ground truth divided by ``||t||``: ``loss = "l1"``, the
+L1 depth loss of the paper (Sec. III-C), or ``"l1_rel"``, the relative error that DeMoN's
+L1-rel reports::
 
-    L = (1 / |V|) sum_{p in V} |Z(p) - Z*(p) / ||t|||.
+    L_l1 = (1 / |V|) sum_{p in V} |Z(p) - Z*(p)|,
+    L_l1_rel = (1 / |V|) sum_{p in V} |Z(p) - Z*(p)| / Z*(p).
 
-With ``network.use_wba_depth`` the extra input stands in for the WBA depth: the
-ground-truth depth times ``exp(wba_noise_std * n)``, ``n ~ N(0, 1)`` per pixel, with a
-fraction ``wba_dropout`` of the pixels set to 0 (unknown).
+Depth completion (``network.use_wba_depth``). The network is then fed what the pipeline
+gives it at run time: the pose *estimated* by the pipeline and its WBA depth and weight
+on the same pairs (:mod:`dtvsfm_jax.train.wba_pairs`, computed once and cached under
+``wba_cache_dir``), while the target stays the ground truth. Validation does the same on
+the held-out pairs.
+
+Warm start: ``init_from`` names a depth checkpoint whose parameters start the network
+(:func:`embed_parameters`: each array is copied into the leading block of the new one,
+so the decoder's extra input channels and the gate head keep their fresh initialisation).
 
 Data split, optimiser (gradient clipping, AdamW, warm-up and cosine schedule) and
 bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
@@ -28,7 +37,8 @@ bookkeeping: :mod:`dtvsfm_jax.train.schedule`, shared with every training loop.
 Checkpoints (:mod:`dtvsfm_jax.checkpoints.store`): the state ``{"params", "opt_state",
 "step"}`` and a sidecar with the configuration, the step, the command of every run that
 contributed (with its wall time), the total training wall time and the validation
-results (the mean loss and DeMoN's L1-inv, sc-inv and L1-rel with the ground-truth pose).
+results (the mean loss and DeMoN's L1-inv, sc-inv and L1-rel with the ground-truth
+pose, or for a completion network with the estimated pose and WBA inputs).
 """
 
 from __future__ import annotations
@@ -37,6 +47,7 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,12 +60,13 @@ from dtvsfm_jax.metrics.depth import depth_errors
 from dtvsfm_jax.train.pair_pool import PairPool, flip_pair, render_pool
 from dtvsfm_jax.train.schedule import TrainSchedule, make_optimizer
 from dtvsfm_jax.train.training_run import TrainResult, TrainingRun
+from dtvsfm_jax.train.wba_pairs import WBAPool, flip_wba_pair, pipeline_wba_pool
 from solvers.lie import se3_inverse
 
 #: Sidecar field naming what a checkpoint holds.
 CHECKPOINT_MODEL = "depth"
-#: Offset of the validation's random key (proxy WBA depth) from the training seed.
-VALIDATION_KEY_OFFSET = 1
+#: The training losses (module docstring).
+LOSSES = ("l1", "l1_rel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +74,9 @@ class DepthTrainConfig(TrainSchedule):
     """Options of :func:`train_depth`; sizes in pixels, learning rates per step.
 
     The data split, optimiser and bookkeeping fields are :class:`~.schedule.TrainSchedule`'s
-    (with smaller defaults here); ``wba_noise_std`` and ``wba_dropout`` corrupt the
-    ground-truth depth into the proxy WBA depth input (:func:`wba_depth_proxy`).
+    (with smaller defaults here); ``loss`` is one of :data:`LOSSES`; ``init_from`` a depth
+    checkpoint to warm-start from (or None); ``wba_cache_dir`` where a completion
+    network's pipeline outputs are cached (module docstring).
     """
 
     num_train_pairs: int = 64
@@ -72,13 +85,14 @@ class DepthTrainConfig(TrainSchedule):
     eval_every: int = 400
     checkpoint_every: int = 200
     network: DepthNetConfig = DepthNetConfig()
-    wba_noise_std: float = 0.1
-    wba_dropout: float = 0.3
+    loss: str = "l1"
+    init_from: str | None = None
+    wba_cache_dir: str = "out/wba_pairs"
 
     def __post_init__(self):
         super().__post_init__()
-        if not (self.wba_noise_std >= 0 and 0 <= self.wba_dropout < 1):
-            raise InputError("invalid DepthTrainConfig: wba_noise_std >= 0, wba_dropout in [0, 1) required")
+        if self.loss not in LOSSES:
+            raise InputError(f"invalid DepthTrainConfig: loss must be one of {LOSSES}, got {self.loss!r}")
 
 
 class DepthBatch(NamedTuple):
@@ -87,8 +101,10 @@ class DepthBatch(NamedTuple):
     image_r: np.ndarray  # (B, H, W, 3)
     image_s: np.ndarray  # (B, H, W, 3)
     K: np.ndarray  # (B, 3, 3), shared by both views
-    T: np.ndarray  # (B, 4, 4) reference to source, ||t|| = 1
-    depth_r: np.ndarray  # (B, H, W) ground truth / ||t||
+    T: np.ndarray  # (B, 4, 4) the input pose, reference to source, ||t|| = 1 (estimated for a completion network)
+    depth_r: np.ndarray  # (B, H, W) ground truth / ||t_gt||
+    wba_depth: np.ndarray | None = None  # (B, H, W) the pipeline's WBA depth, unit ||t_est|| = 1; 0 = unobserved
+    wba_weight: np.ndarray | None = None  # (B, H, W) its weight; 0 = unobserved
 
 
 def unit_translation(T: np.ndarray) -> tuple[np.ndarray, float]:
@@ -101,45 +117,79 @@ def unit_translation(T: np.ndarray) -> tuple[np.ndarray, float]:
     return T, norm
 
 
-def depth_example(pool: PairPool, index: int, flip_x: bool = False, flip_y: bool = False,
+def depth_example(pool: PairPool | WBAPool, index: int, flip_x: bool = False, flip_y: bool = False,
                   swap: bool = False) -> DepthBatch:
-    """Pair ``index`` as one example (no batch axis): flipped, and with the views swapped if ``swap``."""
-    pair = flip_pair(pool, index, flip_x, flip_y)
+    """Pair ``index`` as one example (no batch axis): flipped, and with the views swapped if ``swap``.
+
+    From a :class:`PairPool` the input pose is the ground truth; from a
+    :class:`~dtvsfm_jax.train.wba_pairs.WBAPool` it is the pipeline's estimate, with the
+    WBA depth and weight of the reference view.
+    """
     reference, source = (1, 0) if swap else (0, 1)
+    if isinstance(pool, WBAPool):
+        pair, T_est, wba_depth, wba_weight = flip_wba_pair(pool, index, flip_x, flip_y)
+    else:
+        pair = flip_pair(pool, index, flip_x, flip_y)
     T = np.asarray(se3_inverse(jnp.asarray(pair.T_0to1))) if swap else pair.T_0to1
     T_unit, norm = unit_translation(T)
-    return DepthBatch(pair.images[reference], pair.images[source], pair.K, T_unit.astype(np.float32),
-                      (pair.depths[reference] / norm).astype(np.float32))
+    depth_r = (pair.depths[reference] / norm).astype(np.float32)
+    if not isinstance(pool, WBAPool):
+        return DepthBatch(pair.images[reference], pair.images[source], pair.K, T_unit.astype(np.float32), depth_r)
+    T_input = np.asarray(se3_inverse(jnp.asarray(T_est))) if swap else T_est
+    return DepthBatch(pair.images[reference], pair.images[source], pair.K, T_input.astype(np.float32), depth_r,
+                      wba_depth[reference], wba_weight[reference])
 
 
-def sample_batch(pool: PairPool, config: DepthTrainConfig, step: int) -> DepthBatch:
+def stack_examples(examples: list[DepthBatch]) -> DepthBatch:
+    """The examples stacked on a new first (batch) axis."""
+    return DepthBatch(*(None if field[0] is None else np.stack(field) for field in zip(*examples)))
+
+
+def sample_batch(pool: PairPool | WBAPool, config: DepthTrainConfig, step: int) -> DepthBatch:
     """The batch of ``step``: random pairs, flips and directions, deterministic in ``(seed, step)``."""
     rng = np.random.default_rng((config.seed, step))
-    indices = rng.integers(pool.images.shape[0], size=config.batch_size)
+    indices = rng.integers(len(pool.T_est) if isinstance(pool, WBAPool) else pool.images.shape[0],
+                           size=config.batch_size)
     choices = rng.integers(2, size=(config.batch_size, 3)).astype(bool)
-    examples = [depth_example(pool, i, *c) for i, c in zip(indices, choices)]
-    return DepthBatch(*(np.stack(field) for field in zip(*examples)))
+    return stack_examples([depth_example(pool, i, *c) for i, c in zip(indices, choices)])
 
 
-def validation_batches(pool: PairPool, batch_size: int) -> list[DepthBatch]:
+def validation_batches(pool: PairPool | WBAPool, batch_size: int) -> list[DepthBatch]:
     """The reference direction of every pair of ``pool``, unflipped, in batches of at most ``batch_size``."""
-    examples = [depth_example(pool, i) for i in range(pool.images.shape[0])]
-    return [DepthBatch(*(np.stack(field) for field in zip(*examples[start:start + batch_size])))
-            for start in range(0, len(examples), batch_size)]
+    count = len(pool.T_est) if isinstance(pool, WBAPool) else pool.images.shape[0]
+    examples = [depth_example(pool, i) for i in range(count)]
+    return [stack_examples(examples[start:start + batch_size]) for start in range(0, len(examples), batch_size)]
 
 
-def depth_l1_loss(depth_pred: jnp.ndarray, depth_gt: jnp.ndarray) -> jnp.ndarray:
-    """Mean ``|Z - Z*|`` over the pixels whose ground truth is finite and positive; 0 if there is none."""
+def depth_loss(depth_pred: jnp.ndarray, depth_gt: jnp.ndarray, loss: str = "l1") -> jnp.ndarray:
+    """Mean ``|Z - Z*|`` (``"l1"``) or ``|Z - Z*| / Z*`` (``"l1_rel"``) over the pixels whose ground truth
+    is finite and positive; 0 if there is none."""
     valid = jnp.isfinite(depth_gt) & (depth_gt > 0)
-    error = jnp.where(valid, jnp.abs(depth_pred - jnp.where(valid, depth_gt, 0.0)), 0.0)
-    return error.sum() / jnp.maximum(valid.sum(), 1)
+    target = jnp.where(valid, depth_gt, 1.0)
+    error = jnp.abs(depth_pred - target)
+    if loss == "l1_rel":
+        error = error / target
+    return jnp.where(valid, error, 0.0).sum() / jnp.maximum(valid.sum(), 1)
 
 
-def wba_depth_proxy(key: jax.Array, depth_gt: jnp.ndarray, noise_std: float, dropout: float) -> jnp.ndarray:
-    """Stand-in for the WBA depth at training time: noisy ground truth with holes (0 = unknown)."""
-    noise_key, drop_key = jax.random.split(key)
-    noisy = depth_gt * jnp.exp(noise_std * jax.random.normal(noise_key, depth_gt.shape, depth_gt.dtype))
-    return jnp.where(jax.random.uniform(drop_key, depth_gt.shape) < dropout, 0.0, noisy)
+def embed_parameters(fresh, trained):
+    """``fresh`` with each array of ``trained`` at the same path copied into its leading block.
+
+    An array of ``trained`` of the same shape replaces its counterpart; one smaller along
+    some axes (a convolution given extra input channels) fills the leading slice; paths
+    that ``trained`` lacks (new layers) keep their fresh values. ValueError for an array
+    larger than its counterpart.
+    """
+    trained_flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(trained))
+    merged = {}
+    for path, value in flax.traverse_util.flatten_dict(flax.core.unfreeze(fresh)).items():
+        old = trained_flat.get(path)
+        if old is not None:
+            if old.ndim != value.ndim or any(o > n for o, n in zip(old.shape, value.shape)):
+                raise ValueError(f"parameter {'/'.join(path)}: {old.shape} does not fit into {value.shape}")
+            value = jnp.asarray(value).at[tuple(slice(0, n) for n in old.shape)].set(old)
+        merged[path] = value
+    return flax.traverse_util.unflatten_dict(merged)
 
 
 @functools.lru_cache(maxsize=4)
@@ -153,20 +203,17 @@ def init_params(network_config: DepthNetConfig, height: int, width: int, seed: i
     K = jnp.eye(3, dtype=jnp.float32)[None]
     T = jnp.eye(4, dtype=jnp.float32)[None]
     depth = jnp.ones((1, height, width), jnp.float32)
-    return _jitted_init(network_config)(jax.random.PRNGKey(seed), image, image, K, K, T, depth)
+    return _jitted_init(network_config)(jax.random.PRNGKey(seed), image, image, K, K, T, depth, depth)
 
 
 def init_train_state(config: DepthTrainConfig) -> dict:
-    """Fresh ``{"params", "opt_state", "step"}`` from ``config.seed``."""
+    """Fresh ``{"params", "opt_state", "step"}`` from ``config.seed`` (warm-started from ``init_from``)."""
     params = init_params(config.network, config.scene.height, config.scene.width, config.seed)
+    if config.init_from is not None:
+        from dtvsfm_jax.depth.predict import load_depth_model
+
+        params = embed_parameters(params, load_depth_model(config.init_from).params)
     return {"params": params, "opt_state": make_optimizer(config).init(params), "step": jnp.asarray(0, jnp.int32)}
-
-
-def _wba_input(config: DepthTrainConfig, key, depth_gt):
-    """The proxy WBA depth when the network takes one, else None."""
-    if not config.network.use_wba_depth:
-        return None
-    return wba_depth_proxy(key, depth_gt, config.wba_noise_std, config.wba_dropout)
 
 
 @functools.lru_cache(maxsize=4)
@@ -175,14 +222,14 @@ def make_train_step(config: DepthTrainConfig):
     network = DepthNetwork(config.network)
     optimizer = make_optimizer(config)
 
-    def loss_fn(params, batch: DepthBatch, step):
-        wba = _wba_input(config, jax.random.fold_in(jax.random.PRNGKey(config.seed), step), batch.depth_r)
-        depth = network.apply(params, batch.image_r, batch.image_s, batch.K, batch.K, batch.T, wba)
-        return depth_l1_loss(depth, batch.depth_r)
+    def loss_fn(params, batch: DepthBatch):
+        depth = network.apply(params, batch.image_r, batch.image_s, batch.K, batch.K, batch.T, batch.wba_depth,
+                              batch.wba_weight)
+        return depth_loss(depth, batch.depth_r, config.loss)
 
     @jax.jit
     def train_step(state: dict, batch: DepthBatch):
-        loss, grads = jax.value_and_grad(loss_fn)(state["params"], batch, state["step"])
+        loss, grads = jax.value_and_grad(loss_fn)(state["params"], batch)
         updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, loss
@@ -193,18 +240,18 @@ def make_train_step(config: DepthTrainConfig):
 @functools.lru_cache(maxsize=4)
 def _batched_apply(network_config: DepthNetConfig):
     network = DepthNetwork(network_config)
-    return jax.jit(lambda params, b, wba: network.apply(params, b.image_r, b.image_s, b.K, b.K, b.T, wba))
+    return jax.jit(lambda params, b: network.apply(params, b.image_r, b.image_s, b.K, b.K, b.T, b.wba_depth,
+                                                   b.wba_weight))
 
 
 def evaluate_depth(params, config: DepthTrainConfig, batches: list[DepthBatch]) -> dict:
-    """Mean L1 loss and DeMoN's depth errors (per pair, then averaged) with the ground-truth pose."""
+    """Mean loss and DeMoN's depth errors (per pair, then averaged) with the batches' input poses."""
     apply = _batched_apply(config.network)
     losses, errors = [], []
     for batch in batches:
-        wba = _wba_input(config, jax.random.PRNGKey(config.seed + VALIDATION_KEY_OFFSET), jnp.asarray(batch.depth_r))
-        depth = np.asarray(apply(params, batch, wba))
+        depth = np.asarray(apply(params, batch))
         for pred, gt in zip(depth, batch.depth_r):
-            losses.append(float(depth_l1_loss(pred, gt)))
+            losses.append(float(depth_loss(pred, gt, config.loss)))
             errors.append(depth_errors(pred, gt))
     return {"loss": float(np.mean(losses)), "l1_inv": float(np.mean([e.l1_inv for e in errors])),
             "sc_inv": float(np.mean([e.sc_inv for e in errors])),
@@ -223,10 +270,15 @@ def train_depth(config: DepthTrainConfig, checkpoint_path, *, resume_from=None, 
     run = TrainingRun(CHECKPOINT_MODEL, DepthNetConfig, config, checkpoint_path, command, init_train_state(config),
                       resume_from)
     state, validation, start_step = run.state, run.validation, run.start_step
-    train_pool = render_pool(range(config.train_seed_start, config.train_seed_start + config.num_train_pairs),
-                             config.scene, progress, "render training pairs")
-    val_pool = render_pool(range(config.val_seed_start, config.val_seed_start + config.num_val_pairs),
-                           config.scene, progress, "render validation pairs")
+    train_seeds = range(config.train_seed_start, config.train_seed_start + config.num_train_pairs)
+    val_seeds = range(config.val_seed_start, config.val_seed_start + config.num_val_pairs)
+    train_pool = render_pool(train_seeds, config.scene, progress, "render training pairs")
+    val_pool = render_pool(val_seeds, config.scene, progress, "render validation pairs")
+    if config.network.use_wba_depth:
+        val_pool = pipeline_wba_pool(val_pool, val_seeds, config.scene, config.wba_cache_dir, progress=progress,
+                                     description="pipeline on validation pairs")
+        train_pool = pipeline_wba_pool(train_pool, train_seeds, config.scene, config.wba_cache_dir,
+                                       progress=progress, description="pipeline on training pairs")
     val_batches = validation_batches(val_pool, config.batch_size)
     train_step = make_train_step(config)
 
