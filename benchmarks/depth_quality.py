@@ -1,23 +1,29 @@
-"""Depth quality of the pose-conditioned network and of the WBA depth on held-out synthetic pairs.
+"""Depth quality on held-out synthetic pairs: the WBA depth, the plain depth network and the completion network.
 
 Usage::
 
-    python benchmarks/depth_quality.py --json PATH [--quick] [--checkpoint CKPT] [--pairs N]
+    python benchmarks/depth_quality.py --json PATH [--quick] [--pairs N]
+        [--checkpoint CKPT] [--completion-checkpoint CKPT]
 
 For each held-out pair (seeds ``HELD_OUT_SEED_START + i``, disjoint from the depth
-training seeds ``0..`` and validation seeds ``1e6..``; scene size as in the checkpoint's
-training configuration) the reference-view depth of three methods is compared with the
-ground truth:
+training seeds ``0..`` and validation seeds ``1e6..``; the scene of the completion
+checkpoint's training configuration, 192x144 for the shipped one) the pipeline
+``TwoViewSfM(PipelineConfig())`` (classical flow, the WBA depth as its output) estimates
+the pose and the WBA depth, and the reference-view depth of each method is compared
+with the ground truth:
 
-* ``network_gt_pose``: :func:`dtvsfm_jax.depth.predict.predict_depth` with the
-  ground-truth pose;
-* ``network_estimated_pose``: the same network fed the pose estimated by the pipeline,
-  ``TwoViewSfM(PipelineConfig(flow_backend="classical")).run(...)`` (and its WBA depth,
-  used only by a network configured to take it);
-* ``wba``: the pipeline's WBA depth ``depth_r`` alone (pixels where it is 0 are unknown
-  and left out; ``coverage`` says how many remain);
-* ``network_gt_pose_on_wba_pixels``, ``network_estimated_pose_on_wba_pixels``: the two
-  network depths over the WBA's pixels only, for a like-for-like comparison with ``wba``.
+* ``wba``: the pipeline's WBA depth ``depth_r`` (pixels where it is 0 are unobserved and
+  left out; ``coverage`` says how many remain);
+* ``network_estimated_pose`` / ``network_gt_pose``: the plain pose-conditioned network
+  (``--checkpoint``, the shipped ``depth_small``) fed the estimated / true pose;
+* ``completed_estimated_pose``: the completion network (``--completion-checkpoint``, the
+  shipped ``depth_completion``) fed the estimated pose and the WBA depth with its weight
+  ``mask_r * confidence_r``, what ``--depth-source completed`` returns;
+* ``completed_gt_pose``: the same network fed the true pose (translation normalised to
+  ``||t|| = 1``) and the same WBA inputs.
+
+Each method is scored over all pixels with a ground-truth depth (``all``) and over the
+WBA-observed pixels only (``wba_pixels``), the like-for-like comparison with ``wba``.
 
 Metrics (:mod:`dtvsfm_jax.metrics.depth`): DeMoN's L1-inv, sc-inv and L1-rel, per pair
 and then averaged over pairs. ``demon`` is DeMoN's protocol: the ground truth divided by
@@ -25,13 +31,13 @@ and then averaged over pairs. ``demon`` is DeMoN's protocol: the ground truth di
 measure the scale error of the translation; ``median_scaled`` first scales the
 prediction by ``median(z*) / median(z)`` (scale-invariant). The pipeline's pose errors
 (DeMoN's rotation and signed translation-angle errors, degrees) are reported too. Pairs
-on which the pipeline failed are counted in ``pipeline_failures`` and left out of the
-two pipeline-based methods.
+on which the pipeline failed are counted in ``pipeline_failures`` and left out of every
+method but ``network_gt_pose``.
 
-Timing, all in this process on the same pairs: the network's first call (JIT
-compilation) is reported apart as ``network_compile_ms``; ``network_median_ms`` is the
-median of the remaining calls; ``pipeline_first_ms`` and ``pipeline_median_ms`` likewise
-for the pipeline run.
+Timing, all in this process on the same pairs: each network's first call (JIT
+compilation) is reported apart (``*_compile_ms``), ``*_median_ms`` is the median of the
+remaining calls; ``pipeline_first_ms`` and ``pipeline_median_ms`` likewise for the
+pipeline run.
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ import numpy as np
 
 from dtvsfm_jax.checkpoints.store import load_metadata
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
-from dtvsfm_jax.depth.predict import DEFAULT_CHECKPOINT, load_depth_model, predict_depth
+from dtvsfm_jax.depth.predict import COMPLETION_CHECKPOINT, DEFAULT_CHECKPOINT, load_depth_model, predict_depth
 from dtvsfm_jax.metrics.depth import demon_depth_errors, demon_motion_errors, median_scaled_depth_errors
 from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.two_view import TwoViewSfM
@@ -55,16 +61,17 @@ from dtvsfm_jax.pipeline.two_view import TwoViewSfM
 #: First render seed of the held-out pairs (depth training uses 0.., validation 1e6..).
 HELD_OUT_SEED_START = 2_000_000
 #: Pair counts of a full and a quick run.
-FULL_PAIRS, QUICK_PAIRS = 8, 2
-METHODS = ("network_gt_pose", "network_estimated_pose", "wba", "network_gt_pose_on_wba_pixels",
-           "network_estimated_pose_on_wba_pixels")
+FULL_PAIRS, QUICK_PAIRS = 16, 2
+METHODS = ("wba", "network_estimated_pose", "network_gt_pose", "completed_estimated_pose", "completed_gt_pose")
+PIXEL_SETS = ("all", "wba_pixels")
 METRICS = ("l1_inv", "sc_inv", "l1_rel")
 
 
-def _timed(function, *args):
+def _timed(times: list, function, *args):
     started = time.perf_counter()
     value = function(*args)
-    return value, 1e3 * (time.perf_counter() - started)
+    times.append(1e3 * (time.perf_counter() - started))
+    return value
 
 
 def _errors_json(depth_pred, depth_gt, t_gt) -> dict:
@@ -84,47 +91,65 @@ def _mean_over_pairs(records: list[dict]) -> dict:
     return summary
 
 
-def run(num_pairs: int, checkpoint: Path) -> dict:
-    model = load_depth_model(checkpoint)
-    scene = load_metadata(checkpoint)["config"]["scene"]
+def _unit_translation(T: np.ndarray) -> np.ndarray:
+    T = np.array(T, dtype=np.float64, copy=True)
+    T[:3, 3] /= np.linalg.norm(T[:3, 3])
+    return T
+
+
+def _timing(times: list) -> dict:
+    return {"compile_ms": times[0] if times else None,
+            "median_ms": float(np.median(times[1:])) if len(times) > 1 else None}
+
+
+def run(num_pairs: int, checkpoint: Path, completion_checkpoint: Path) -> dict:
+    network, completion = load_depth_model(checkpoint), load_depth_model(completion_checkpoint)
+    scene = load_metadata(completion_checkpoint)["config"]["scene"]
     config = SceneConfig(width=scene["width"], height=scene["height"])
-    pipeline = TwoViewSfM(PipelineConfig(flow_backend="classical"))
-    per_pair, network_ms, pipeline_ms, failures = [], [], [], []
+    pipeline = TwoViewSfM(PipelineConfig())
+    per_pair, failures = [], []
+    times = {"network": [], "completion": [], "pipeline": []}
     for index in range(num_pairs):
         seed = HELD_OUT_SEED_START + index
         pair = render_pair(seed, config)
         t_gt = pair.T_0to1[:3, 3]
-        depth_gt, gt_ms = _timed(predict_depth, model, pair.image_r, pair.image_s, pair.K, pair.K, pair.T_0to1)
-        network_ms.append(gt_ms)
-        result, run_ms = _timed(pipeline.run, pair.image_r, pair.image_s, pair.K, pair.K)
-        pipeline_ms.append(run_ms)
-        record = {"seed": seed, "network_gt_pose": _errors_json(depth_gt, pair.depth_r, t_gt)}
+        views = (pair.image_r, pair.image_s, pair.K, pair.K)
+        depths = {"network_gt_pose": _timed(times["network"], predict_depth, network, *views, pair.T_0to1)}
+        result = _timed(times["pipeline"], pipeline.run, *views)
+        record = {"seed": seed}
         if result.failed:
             failures.append({"seed": seed, "reason": result.failure_reason})
         else:
-            depth_est, est_ms = _timed(predict_depth, model, pair.image_r, pair.image_s, pair.K, pair.K,
-                                       result.T_0to1, result.depth_r)
-            network_ms.append(est_ms)
-            motion = demon_motion_errors(result.T_0to1, pair.T_0to1)
-            on_wba = result.depth_r > 0
-            record.update({
-                "network_estimated_pose": _errors_json(depth_est, pair.depth_r, t_gt),
-                "wba": _errors_json(result.depth_r, pair.depth_r, t_gt),
-                "network_gt_pose_on_wba_pixels": _errors_json(np.where(on_wba, depth_gt, 0.0), pair.depth_r, t_gt),
-                "network_estimated_pose_on_wba_pixels": _errors_json(np.where(on_wba, depth_est, 0.0),
-                                                                     pair.depth_r, t_gt),
-                "rotation_error_deg": float(motion.rotation),
-                "translation_angle_error_deg": float(motion.translation_angle),
-                "wba_status": str(result.flags.get("wba_status")),
+            wba = (result.depth_r, result.mask_r * result.confidence_r)
+            depths.update({
+                "wba": result.depth_r,
+                "network_estimated_pose": _timed(times["network"], predict_depth, network, *views, result.T_0to1),
+                "completed_estimated_pose": _timed(times["completion"], predict_depth, completion, *views,
+                                                   result.T_0to1, *wba),
+                "completed_gt_pose": _timed(times["completion"], predict_depth, completion, *views,
+                                            _unit_translation(pair.T_0to1), *wba),
             })
+            motion = demon_motion_errors(result.T_0to1, pair.T_0to1)
+            record.update({"rotation_error_deg": float(motion.rotation),
+                           "translation_angle_error_deg": float(motion.translation_angle),
+                           "wba_status": str(result.flags.get("wba_status"))})
+        on_wba = result.depth_r > 0
+        for method, depth in depths.items():
+            record[method] = {"all": _errors_json(depth, pair.depth_r, t_gt)}
+            if not result.failed:
+                record[method]["wba_pixels"] = _errors_json(np.where(on_wba, depth, 0.0), pair.depth_r, t_gt)
         per_pair.append(record)
-    summary = {method: _mean_over_pairs([r[method] for r in per_pair if method in r]) for method in METHODS}
+    summary = {method: {pixels: _mean_over_pairs([r[method][pixels] for r in per_pair
+                                                   if method in r and pixels in r[method]])
+                        for pixels in PIXEL_SETS}
+               for method in METHODS}
     estimated = [r for r in per_pair if "rotation_error_deg" in r]
     return {
         "pairs": num_pairs,
         "image_size": [config.width, config.height],
         "seeds": [HELD_OUT_SEED_START, HELD_OUT_SEED_START + num_pairs - 1],
         "checkpoint": str(checkpoint),
+        "completion_checkpoint": str(completion_checkpoint),
         "methods": summary,
         "pose_errors_deg": {
             "rotation_mean": float(np.mean([r["rotation_error_deg"] for r in estimated])) if estimated else None,
@@ -132,12 +157,7 @@ def run(num_pairs: int, checkpoint: Path) -> dict:
                                        if estimated else None),
         },
         "pipeline_failures": failures,
-        "timings_ms": {
-            "network_compile_ms": network_ms[0],
-            "network_median_ms": float(np.median(network_ms[1:])) if len(network_ms) > 1 else None,
-            "pipeline_first_ms": pipeline_ms[0],
-            "pipeline_median_ms": float(np.median(pipeline_ms[1:])) if len(pipeline_ms) > 1 else None,
-        },
+        "timings_ms": {name: _timing(values) for name, values in times.items()},
         "per_pair": per_pair,
     }
 
@@ -147,13 +167,15 @@ def main(argv=None) -> int:
     parser.add_argument("--json", required=True, help="file to write the results to")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_PAIRS} pairs instead of {FULL_PAIRS}")
     parser.add_argument("--pairs", type=int, default=None, help="number of held-out pairs (overrides --quick)")
-    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="depth checkpoint")
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="plain depth checkpoint")
+    parser.add_argument("--completion-checkpoint", type=Path, default=COMPLETION_CHECKPOINT,
+                        help="completion depth checkpoint")
     args = parser.parse_args(argv)
     num_pairs = args.pairs if args.pairs is not None else (QUICK_PAIRS if args.quick else FULL_PAIRS)
     if num_pairs < 1:
         parser.error("--pairs must be at least 1")
     results = {"command": shlex.join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]), "quick": args.quick,
-               **run(num_pairs, args.checkpoint)}
+               **run(num_pairs, args.checkpoint, args.completion_checkpoint)}
     text = json.dumps(results, indent=2)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(text + "\n")

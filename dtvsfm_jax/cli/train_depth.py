@@ -2,7 +2,9 @@
 
 ``dtvsfm train depth --out PATH`` trains :mod:`dtvsfm_jax.depth.network` on synthetic
 pairs with the ground-truth pose (:mod:`dtvsfm_jax.train.depth`) and writes ``PATH``
-(msgpack) with its JSON sidecar. Options left out keep the value of the default
+(msgpack) with its JSON sidecar; with ``--use-wba-depth`` it trains the completion
+network on the pipeline's own pose and WBA output for those pairs (computed on first use
+and cached under ``--wba-cache-dir``), warm-started from ``--init-from CKPT`` if given. Options left out keep the value of the default
 :class:`DepthTrainConfig`, or with ``--resume CKPT`` the value recorded in that
 checkpoint's sidecar; training then continues from its step to ``--steps`` and writes
 to ``--out`` (default: ``CKPT``). :data:`DEPTH_TRAINER` is the entry of
@@ -19,7 +21,7 @@ from dtvsfm_jax.cli.training_options import (add_training_arguments, given, pars
 
 def add_depth_arguments(parser) -> None:
     """The options of ``dtvsfm train depth``."""
-    from dtvsfm_jax.train.depth import DepthTrainConfig
+    from dtvsfm_jax.train.depth import LOSSES, DepthTrainConfig
 
     default = DepthTrainConfig()
     net = default.network
@@ -32,7 +34,10 @@ def add_depth_arguments(parser) -> None:
     option("--min-depth", float, net.min_depth, "nearest hypothesis, in units of ||t||")
     option("--max-depth", float, net.max_depth, "farthest hypothesis, in units of ||t||")
     parser.add_argument("--use-wba-depth", action="store_true", default=None,
-                        help="give the network a (proxy) WBA depth input")
+                        help="train the completion network: the pipeline's WBA depth and weight as inputs")
+    parser.add_argument("--loss", choices=LOSSES, default=None, help=f"training loss (default: {default.loss})")
+    parser.add_argument("--init-from", default=None, help="depth checkpoint whose parameters start the network")
+    option("--wba-cache-dir", str, default.wba_cache_dir, "cache of the pipeline's WBA output on the training pairs")
 
 
 def depth_config_from_args(args, base):
@@ -42,7 +47,9 @@ def depth_config_from_args(args, base):
         attention_level=args.attention_level, attention_channels=args.attention_channels,
         num_depths=args.num_depths, min_depth=args.min_depth, max_depth=args.max_depth,
         use_wba_depth=args.use_wba_depth))
-    return training_overrides(args, base, network)
+    config = training_overrides(args, base, network)
+    return dataclasses.replace(config, **given(loss=args.loss, init_from=args.init_from,
+                                               wba_cache_dir=args.wba_cache_dir))
 
 
 def train_depth_command(args) -> int:

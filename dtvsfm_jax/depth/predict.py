@@ -38,6 +38,10 @@ from solvers.lie import se3_inverse
 
 #: The checkpoint shipped with the package (it may be missing in a source tree).
 DEFAULT_CHECKPOINT = shipped_checkpoint("depth_small")
+#: The shipped completion network (``use_wba_depth``), trained on the pipeline's WBA output at 192x144.
+COMPLETION_CHECKPOINT = shipped_checkpoint("depth_completion")
+#: The shipped checkpoint of each network depth source of the pipeline.
+SHIPPED_DEPTH_MODELS = {"network": DEFAULT_CHECKPOINT, "completed": COMPLETION_CHECKPOINT}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

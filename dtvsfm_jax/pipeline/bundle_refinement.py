@@ -187,10 +187,12 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
       refinement: rounds, referee depth, RBF width and flow mix.
       wba: the bundle adjustment of every round.
       depth_network: the depth network and the two images; needed (and used) when
-        ``refinement.depth`` is "network".
+        ``refinement.depth`` is "network" or "completed".
     """
-    if (refinement.depth == "network") != (depth_network is not None):
-        raise ValueError("depth_network is needed exactly when refinement.depth is 'network'")
+    if (refinement.depth != "wba") != (depth_network is not None):
+        raise ValueError("depth_network is needed exactly when refinement.depth is 'network' or 'completed'")
+    if depth_network is not None and depth_network.config.use_wba_depth != (refinement.depth == "completed"):
+        raise ValueError("refinement.depth 'completed' needs a completion network (use_wba_depth), 'network' a plain one")
     height, width = forward.weight.shape
     n_dense = height * width
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
@@ -262,7 +264,7 @@ def bundle_adjust_and_refine(T_init: jax.Array, forward: DirectionSites, backwar
       wba: the bundle adjustment of every round.
       depth_start: "both", "triangulated" or "ones" (module docstring).
       depth_network: the depth network and the two images; needed (and used) when
-        ``refinement.depth`` is "network".
+        ``refinement.depth`` is "network" or "completed".
     """
     first = first_bundle_adjustment(T_init, forward, backward, K_r, K_s, wba, depth_start)
     return refinement_rounds(first, forward, backward, K_r, K_s, refinement, wba, depth_network)

@@ -37,9 +37,9 @@ MASK_MODES = ("confidence_and_ransac", "confidence", "ransac")
 #: Starts of the first bundle adjustment's depths (:mod:`.bundle_refinement`).
 DEPTH_STARTS = ("both", "triangulated", "ones")
 #: Sources of the refinement rounds' depth (:mod:`.refinement_depth`).
-REFINEMENT_DEPTHS = ("wba", "network")
+REFINEMENT_DEPTHS = ("wba", "network", "completed")
 #: Depth maps a run can return.
-DEPTH_SOURCES = ("wba", "network")
+DEPTH_SOURCES = ("wba", "network", "completed")
 #: Flow backends by name (:func:`dtvsfm_jax.flow.base.make_flow_backend`).
 FLOW_BACKENDS = ("classical", "learned")
 
@@ -129,8 +129,10 @@ class RefinementConfig:
     Attributes:
       iterations: rounds of "induced flow -> re-weight and mix -> WBA".
       depth: the depth each round computes the induced flow from: "wba" (project
-        default: the previous round's WBA depth) or "network" (the paper's: the shipped
-        depth network at the previous round's pose; :mod:`.refinement_depth`).
+        default: the previous round's WBA depth), "network" (the paper's: the shipped
+        depth network at the previous round's pose; :mod:`.refinement_depth`) or
+        "completed" (the shipped completion network fed that pose and the previous
+        round's WBA depth and weight).
       rbf_sigma: width (px) of the RBF re-weighting ``exp(-|y - y_ind|^2 / (2 sigma^2))``
         (project default: on 50 held-out synthetic tuning pairs, 4 rounds of the WBA-depth
         refinement lower the mean errors more at 1 px than at 2 or 3, and on the ScanNet
@@ -165,8 +167,10 @@ class PipelineConfig:
         from "triangulated" and from "ones", the lower final cost wins), "triangulated"
         (every site triangulated at the RANSAC pose) or "ones" (the paper's start).
       depth_source: "wba" (the bundle adjustment's depth, 0 where no pixel weight
-        observed it) or "network" (the pose-conditioned depth network fed the final pose;
-        dense).
+        observed it), "network" (the pose-conditioned depth network fed the final pose;
+        dense) or "completed" (the completion network fed the final pose and the WBA depth
+        with its weight ``mask * confidence``: dense, and the WBA's depth where it is
+        trusted; :mod:`dtvsfm_jax.depth.network`).
       use_backward_flow: also use the source-to-reference flow in RANSAC and the WBA.
       use_sparse_matches: add the flow backend's sparse matches to the RANSAC sample and
         as extra WBA sites.

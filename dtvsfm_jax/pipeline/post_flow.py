@@ -127,7 +127,7 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
       sparse: ``(M,)`` sparse matches (zero-weight padding allowed; ``M`` may be 0).
       config: the pipeline configuration (static).
       depth_network: the depth network and the images, when ``config.refinement.depth``
-        is "network".
+        is "network" or "completed".
     """
     dtype = flow.flow_r2s.dtype
     K_r, K_s = K_r.astype(dtype), K_s.astype(dtype)

@@ -2,7 +2,7 @@
 
 A refinement round (:mod:`.refinement`) compares the predicted flow ``Y`` with the flow
 ``Y_ind = induced_flow(T, D)`` of the previous round's pose ``T`` and a depth ``D`` of
-each view. That depth comes from one of two sources (``RefinementConfig.depth``):
+each view. That depth comes from one of three sources (``RefinementConfig.depth``):
 
 - ``"wba"``: the previous round's WBA depth. Every WBA pixel has a depth of its own, so
   ``Y_ind`` reproduces the flow's component along the epipolar line exactly, and
@@ -11,6 +11,9 @@ each view. That depth comes from one of two sources (``RefinementConfig.depth``)
   :mod:`dtvsfm_jax.depth`, fed both images and ``T``. Its depth owes nothing to the
   pixel's own flow, so ``|Y - Y_ind|`` also measures the flow's error along the
   epipolar line.
+- ``"completed"``: the completion network (``use_wba_depth``), fed ``T`` and the previous
+  round's WBA depth with the round-0 weights: the WBA's own depth where the gate trusts
+  it, the network's elsewhere.
 
 Scale: ``T``'s translation is normalised to ``||t|| = 1`` and the network returns depth
 in that unit, the unit of the WBA depth; the source view's depth comes from the swapped

@@ -35,7 +35,7 @@ from contextlib import contextmanager
 import jax
 import jax.numpy as jnp
 
-from dtvsfm_jax.depth.predict import load_depth_model, predict_depth, predict_source_depth
+from dtvsfm_jax.depth.predict import SHIPPED_DEPTH_MODELS, load_depth_model, predict_depth, predict_source_depth
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowBackend, make_flow_backend
 from dtvsfm_jax.pipeline.batched import pair_keys
@@ -76,7 +76,7 @@ class TwoViewSfM:
         self.config = config
         self.flow_backend = flow_backend if flow_backend is not None else make_flow_backend(config.flow_backend)
         self.on_stage = on_stage
-        self._depth_model_cache = None
+        self._depth_models = {}
 
     def run(self, image_r, image_s, K_r=None, K_s=None) -> TwoViewResult:
         """Estimate ``T_0to1`` and the depth of both views; see :class:`TwoViewResult`.
@@ -103,8 +103,8 @@ class TwoViewSfM:
         sparse_matches = prediction.sparse if config.use_sparse_matches else None
         sparse = padded_sparse_matches(sparse_matches)
         depth_network = None
-        if config.refinement.depth == "network":
-            model = self._depth_model()
+        if config.refinement.depth != "wba":
+            model = self._depth_model(config.refinement.depth)
             depth_network = DepthNetworkInputs(model.config, model.params, jnp.asarray(image_r, jnp.float32),
                                                jnp.asarray(image_s, jnp.float32))
         if config.ransac_backend == "opencv":
@@ -128,21 +128,24 @@ class TwoViewSfM:
                      "ransac_fallback": False, **focal_flags}
         result = build_result(prediction, flags, timer.timings_ms, K_r, K_s, calibration, estimate,
                               failure_reason(estimate, config))
-        if config.depth_source == "network" and not result.failed:
+        if config.depth_source != "wba" and not result.failed:
             with timer.stage("depth_network"):
-                model = self._depth_model()
-                result = dataclasses.replace(
-                    result, depth_r=predict_depth(model, image_r, image_s, result.K_r, result.K_s, result.T_0to1),
-                    depth_s=predict_source_depth(model, image_r, image_s, result.K_r, result.K_s, result.T_0to1),
-                    timings_ms=timer.timings_ms)
+                model = self._depth_model(config.depth_source)
+                completed = config.depth_source == "completed"
+                wba_r = (result.depth_r, result.mask_r * result.confidence_r) if completed else ()
+                wba_s = (result.depth_s, result.mask_s * result.confidence_s) if completed else ()
+                arguments = (model, image_r, image_s, result.K_r, result.K_s, result.T_0to1)
+                result = dataclasses.replace(result, depth_r=predict_depth(*arguments, *wba_r),
+                                             depth_s=predict_source_depth(*arguments, *wba_s),
+                                             timings_ms=timer.timings_ms)
         return self._finish(result)
 
     def _finish(self, result: TwoViewResult) -> TwoViewResult:
         result.flags["depth_source"] = self.config.depth_source
         return result
 
-    def _depth_model(self):
-        """The shipped depth network, loaded on first use."""
-        if self._depth_model_cache is None:
-            self._depth_model_cache = load_depth_model()
-        return self._depth_model_cache
+    def _depth_model(self, source: str):
+        """The shipped depth network of ``source`` ("network" or "completed"), loaded on first use."""
+        if source not in self._depth_models:
+            self._depth_models[source] = load_depth_model(SHIPPED_DEPTH_MODELS[source])
+        return self._depth_models[source]
