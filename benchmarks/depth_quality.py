@@ -26,7 +26,8 @@ Each method is scored over all pixels with a ground-truth depth (``all``) and ov
 WBA-observed pixels only (``wba_pixels``), the like-for-like comparison with ``wba``.
 
 Metrics (:mod:`dtvsfm_jax.metrics.depth`): DeMoN's L1-inv, sc-inv and L1-rel, per pair
-and then averaged over pairs. ``demon`` is DeMoN's protocol: the ground truth divided by
+and then averaged over pairs (and, in ``*_median_over_pairs``, their median over pairs:
+one pair whose pose went wrong can dominate a mean). ``demon`` is DeMoN's protocol: the ground truth divided by
 ``||t_gt||``, the prediction (for ``||t|| = 1``) left as it is, so L1-inv and L1-rel also
 measure the scale error of the translation; ``median_scaled`` first scales the
 prediction by ``median(z*) / median(z)`` (scale-invariant). The pipeline's pose errors
@@ -88,6 +89,8 @@ def _mean_over_pairs(records: list[dict]) -> dict:
     summary = {"pairs": len(records), "coverage": float(np.mean([r["coverage"] for r in records]))}
     for protocol in ("demon", "median_scaled"):
         summary[protocol] = {m: float(np.mean([r[protocol][m] for r in records])) for m in METRICS}
+        summary[f"{protocol}_median_over_pairs"] = {m: float(np.median([r[protocol][m] for r in records]))
+                                                    for m in METRICS}
     return summary
 
 

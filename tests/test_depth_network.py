@@ -116,6 +116,7 @@ def _partly_unknown(depth):
     wba[:5] = 0.0
     wba[6, 6] = np.nan
     weight = np.where(np.isfinite(wba) & (wba > 0), np.linspace(0.1, 1.0, wba.size).reshape(wba.shape), 0.0)
+    weight[-3:] = 1.0  # the WBA's most trusted pixels
     return wba, weight
 
 
@@ -159,7 +160,8 @@ def test_normalised_convolution_is_the_weighted_block_mean_and_the_mean_weight()
 
 
 def test_the_gate_passes_the_wba_depth_on_observed_pixels_and_nothing_else(wba_model, odd_pair):
-    """Gate saturated open: observed pixels return the WBA depth; open or shut, unobserved pixels are the same."""
+    """Gate saturated open: observed pixels return the WBA depth; shut: so do the pixels of weight one, and the
+    others move off it; open or shut, unobserved pixels are the same."""
     wba, weight = _partly_unknown(odd_pair.depth_r)
     wba = np.clip(np.nan_to_num(wba), 0.0, wba_model.config.max_depth)
     network = DepthNetwork(wba_model.config)
@@ -179,7 +181,10 @@ def test_the_gate_passes_the_wba_depth_on_observed_pixels_and_nothing_else(wba_m
     observed = weight > 0
     np.testing.assert_allclose(open_[observed], np.maximum(wba[observed], wba_model.config.min_depth), rtol=1e-4)
     np.testing.assert_array_equal(open_[~observed], shut[~observed])
-    assert np.abs(shut[observed] - wba[observed]).max() > 1e-2  # shut, the network's own estimate
+    trusted = weight == 1.0
+    assert trusted.sum() >= 2 * ODD_WIDTH
+    np.testing.assert_allclose(shut[trusted], np.maximum(wba[trusted], wba_model.config.min_depth), rtol=1e-4)
+    assert np.abs(shut[observed & ~trusted] - wba[observed & ~trusted]).max() > 1e-2  # shut, partly the network's
 
 
 @pytest.fixture(scope="module")

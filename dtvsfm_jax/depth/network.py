@@ -49,13 +49,14 @@ and completes it:
   estimate is all the decoder has.
 - Output, a gated residual on the normalised inverse depth::
 
-      u = g u_wba + (1 - g) u_net,    g = [w > 0] sigmoid(gamma),
+      u = g u_wba + (1 - g) u_net,    g = [w > 0] (w + (1 - w) sigmoid(gamma)),
 
   ``u_net`` being the plain network's output above (the decoder's dense estimate) and
-  ``gamma`` a second head whose bias starts at :data:`INITIAL_GATE_LOGIT`. Where the
-  WBA observed a pixel, the output starts at the WBA depth and departs from it only as
-  far as training shows the WBA there to be wrong (low weights, occlusion edges); where
-  it did not, the output is the network's.
+  ``gamma`` a second head whose bias starts at :data:`INITIAL_GATE_LOGIT`. The gate is
+  at least the WBA weight: a pixel the WBA observed with weight one keeps the WBA depth
+  exactly, and the network can move a pixel away from it only in proportion to
+  ``1 - w``, as far as training shows the WBA there to be wrong (low weights, occlusion
+  edges). Where the WBA did not observe a pixel, the output is the network's.
 
 Scale: depths (hypotheses, output, WBA input) are in the unit of ``||t||``; the network
 expects ``||t|| = 1`` (:mod:`dtvsfm_jax.depth.predict` normalises the pose).
@@ -82,7 +83,7 @@ INITIAL_TEMPERATURE = 10.0
 NORM_FLOOR = 1e-12
 #: Attention logit of an invalid sample (finite, so a pixel with none valid stays finite).
 MASKED_LOGIT = -1e9
-#: Initial gate logit of the completion output (sigmoid(3) = 0.95: observed pixels start at the WBA depth).
+#: Initial gate logit of the completion output (sigmoid(3) = 0.95: observed pixels start near the WBA depth).
 INITIAL_GATE_LOGIT = 3.0
 
 
@@ -292,6 +293,6 @@ class DepthNetwork(nn.Module):
         if config.use_wba_depth:
             gate_logit = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros,
                                  bias_init=nn.initializers.constant(INITIAL_GATE_LOGIT), name="head_gate")(x)[..., 0]
-            gate = jnp.where(weight > 0, jax.nn.sigmoid(gate_logit), 0.0)
+            gate = jnp.where(weight > 0, weight + (1.0 - weight) * jax.nn.sigmoid(gate_logit), 0.0)
             u = gate * u_wba + (1.0 - gate) * u
         return 1.0 / (rho_far + u * (rho_near - rho_far))

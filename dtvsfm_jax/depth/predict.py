@@ -65,7 +65,7 @@ def load_depth_model(path=DEFAULT_CHECKPOINT) -> DepthModel:
     image = jnp.zeros((1, 32, 32, 3), jnp.float32)  # parameters fit any size; only their shapes are traced
     target = jax.eval_shape(
         lambda: DepthNetwork(config).init(jax.random.PRNGKey(0), image, image, jnp.eye(3)[None], jnp.eye(3)[None],
-                                          jnp.eye(4)[None], jnp.ones(image.shape[:3])))
+                                          jnp.eye(4)[None], jnp.ones(image.shape[:3]), jnp.ones(image.shape[:3])))
     params = load_checkpoint(path, {"params": target})["params"]
     return DepthModel(config=config, params=jax.tree.map(jnp.asarray, params))
 

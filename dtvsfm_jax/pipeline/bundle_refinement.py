@@ -192,7 +192,8 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
     if (refinement.depth != "wba") != (depth_network is not None):
         raise ValueError("depth_network is needed exactly when refinement.depth is 'network' or 'completed'")
     if depth_network is not None and depth_network.config.use_wba_depth != (refinement.depth == "completed"):
-        raise ValueError("refinement.depth 'completed' needs a completion network (use_wba_depth), 'network' a plain one")
+        raise ValueError("refinement.depth 'completed' needs a completion network (use_wba_depth), "
+                         "'network' a plain one")
     height, width = forward.weight.shape
     n_dense = height * width
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
