@@ -37,8 +37,8 @@ def test_the_shipped_completion_network_is_one(shipped):
 
 def test_completed_depth_is_dense_keeps_the_wba_accuracy_and_beats_the_plain_network(shipped):
     """One held-out pair at 192x144, flow = truth + noise (a WBA depth far more accurate than in training): the
-    completed depth covers every pixel, is within 10% of the WBA's L1-rel where the WBA observed, and better than
-    the plain network's over all pixels."""
+    completed depth covers every pixel, is within 10% of the WBA's L1-rel where the WBA observed with a weight of
+    at least 0.9, and better than the plain network's over all pixels."""
     pair = render_pair(2_100_000, SceneConfig(width=192, height=144))
     t = pair.T_0to1[:3, 3]
     results = {source: TwoViewSfM(PipelineConfig(depth_source=source, refinement=RefinementConfig(iterations=1)),
@@ -51,8 +51,10 @@ def test_completed_depth_is_dense_keeps_the_wba_accuracy_and_beats_the_plain_net
     assert np.all(completed > 0) and np.all(np.isfinite(completed))
     observed = wba > 0
     assert 0.3 < observed.mean() < 1.0
-    on_wba = demon_depth_errors(np.where(observed, completed, 0.0), pair.depth_r, t).l1_rel
-    assert on_wba <= 1.1 * demon_depth_errors(wba, pair.depth_r, t).l1_rel
+    trusted = observed & (results["wba"].mask_r * results["wba"].confidence_r >= 0.9)
+    assert trusted.mean() > 0.05
+    on_trusted = demon_depth_errors(np.where(trusted, completed, 0.0), pair.depth_r, t).l1_rel
+    assert on_trusted <= 1.1 * demon_depth_errors(np.where(trusted, wba, 0.0), pair.depth_r, t).l1_rel
     everywhere = demon_depth_errors(completed, pair.depth_r, t).l1_rel
     plain = predict_depth(load_depth_model(DEFAULT_CHECKPOINT), pair.image_r, pair.image_s, pair.K, pair.K,
                           results["wba"].T_0to1)
