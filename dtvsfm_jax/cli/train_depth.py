@@ -4,7 +4,8 @@
 pairs with the ground-truth pose (:mod:`dtvsfm_jax.train.depth`) and writes ``PATH``
 (msgpack) with its JSON sidecar; with ``--use-wba-depth`` it trains the completion
 network on the pipeline's own pose and WBA output for those pairs (computed on first use
-and cached under ``--wba-cache-dir``), warm-started from ``--init-from CKPT`` if given. Options left out keep the value of the default
+and cached under ``--wba-cache-dir``), warm-started from ``--init-from CKPT`` if given.
+Options left out keep the value of the default
 :class:`DepthTrainConfig`, or with ``--resume CKPT`` the value recorded in that
 checkpoint's sidecar; training then continues from its step to ``--steps`` and writes
 to ``--out`` (default: ``CKPT``). :data:`DEPTH_TRAINER` is the entry of

@@ -140,6 +140,11 @@ def depth_example(pool: PairPool | WBAPool, index: int, flip_x: bool = False, fl
                       wba_depth[reference], wba_weight[reference])
 
 
+def num_pairs(pool: PairPool | WBAPool) -> int:
+    """The number of pairs of ``pool``."""
+    return (pool.pairs if isinstance(pool, WBAPool) else pool).images.shape[0]
+
+
 def stack_examples(examples: list[DepthBatch]) -> DepthBatch:
     """The examples stacked on a new first (batch) axis."""
     return DepthBatch(*(None if field[0] is None else np.stack(field) for field in zip(*examples)))
@@ -148,16 +153,14 @@ def stack_examples(examples: list[DepthBatch]) -> DepthBatch:
 def sample_batch(pool: PairPool | WBAPool, config: DepthTrainConfig, step: int) -> DepthBatch:
     """The batch of ``step``: random pairs, flips and directions, deterministic in ``(seed, step)``."""
     rng = np.random.default_rng((config.seed, step))
-    indices = rng.integers(len(pool.T_est) if isinstance(pool, WBAPool) else pool.images.shape[0],
-                           size=config.batch_size)
+    indices = rng.integers(num_pairs(pool), size=config.batch_size)
     choices = rng.integers(2, size=(config.batch_size, 3)).astype(bool)
     return stack_examples([depth_example(pool, i, *c) for i, c in zip(indices, choices)])
 
 
 def validation_batches(pool: PairPool | WBAPool, batch_size: int) -> list[DepthBatch]:
     """The reference direction of every pair of ``pool``, unflipped, in batches of at most ``batch_size``."""
-    count = len(pool.T_est) if isinstance(pool, WBAPool) else pool.images.shape[0]
-    examples = [depth_example(pool, i) for i in range(count)]
+    examples = [depth_example(pool, i) for i in range(num_pairs(pool))]
     return [stack_examples(examples[start:start + batch_size]) for start in range(0, len(examples), batch_size)]
 
 

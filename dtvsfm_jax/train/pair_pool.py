@@ -39,6 +39,13 @@ def render_pool(seeds, scene: SceneConfig, progress: bool = True, description: s
     )
 
 
+def mirror_pose(T: np.ndarray, axis: int) -> np.ndarray:
+    """``S T S`` with ``S = diag(...)`` holding -1 at ``axis`` (0 = x, 1 = y): the pose of both cameras mirrored."""
+    S = np.ones(4, np.float32)
+    S[axis] = -1.0
+    return S[:, None] * T * S[None, :]
+
+
 def flip_pair(pool: PairPool, index: int, flip_x: bool, flip_y: bool) -> PairPool:
     """Pair ``index`` of ``pool`` (no batch axis), mirrored left-right and/or up-down."""
     images, depths, visible = pool.images[index], pool.depths[index], pool.visible[index]
@@ -51,9 +58,7 @@ def flip_pair(pool: PairPool, index: int, flip_x: bool, flip_y: bool) -> PairPoo
         images = np.flip(images, axis=pixel_axis)
         depths = np.flip(depths, axis=pixel_axis)
         visible = np.flip(visible, axis=pixel_axis)
-        S = np.ones(4, np.float32)
-        S[axis] = -1.0
-        T = S[:, None] * T * S[None, :]
+        T = mirror_pose(T, axis)
         K[axis, 2] = size - 1 - K[axis, 2]
         K[0, 1] = -K[0, 1]
     return PairPool(np.ascontiguousarray(images), np.ascontiguousarray(depths), np.ascontiguousarray(visible), K, T)

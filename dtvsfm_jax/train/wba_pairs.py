@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from dtvsfm_jax.data.synthetic import SceneConfig
 from dtvsfm_jax.pipeline.config import PipelineConfig
-from dtvsfm_jax.train.pair_pool import PairPool, flip_pair
+from dtvsfm_jax.train.pair_pool import PairPool, flip_pair, mirror_pose
 
 
 class WBAPool(NamedTuple):
@@ -97,8 +97,10 @@ def pipeline_wba_pool(pairs: PairPool, seeds, scene: SceneConfig, cache_dir, pip
             partial = path.with_suffix(".partial.npz")
             np.savez(partial, **record)
             partial.replace(path)
-        with np.load(path) as stored:
-            records.append({k: stored[k] for k in stored.files})
+        else:
+            with np.load(path) as stored:
+                record = {k: stored[k] for k in stored.files}
+        records.append(record)
     return WBAPool(pairs, *(np.stack([r[k] for r in records]) for k in ("T_est", "depth", "weight", "failed")))
 
 
@@ -109,7 +111,5 @@ def flip_wba_pair(pool: WBAPool, index: int, flip_x: bool, flip_y: bool):
     for flip, axis in ((flip_x, 0), (flip_y, 1)):
         if flip:
             depth, weight = np.flip(depth, axis=2 - axis), np.flip(weight, axis=2 - axis)
-            S = np.ones(4, np.float32)
-            S[axis] = -1.0
-            T = S[:, None] * T * S[None, :]
+            T = mirror_pose(T, axis)
     return pair, T, np.ascontiguousarray(depth), np.ascontiguousarray(weight)
