@@ -129,6 +129,34 @@ def test_pipeline_recovers_pose_from_noisy_flow(pair):
     assert set(result.timings_ms) >= {"flow", "ransac", "wba_and_refinement"}
 
 
+def test_depths_the_flow_cannot_tell_from_infinity_are_reported_unknown(pair):
+    """A block of confident reference flow that points at infinity (rotation only: it lies on
+    the epipolar lines, so the mask keeps it) gets depth 0, not the far depths the solve ran to;
+    pixels whose true parallax is a few pixels keep their depth."""
+    block = np.zeros(pair.valid_r.shape, bool)
+    block[20:40, 30:60] = True
+    at_infinity = np.asarray(induced_flow(jnp.asarray(pair.T_0to1), pair.K, pair.K,
+                                          jnp.full(pair.valid_r.shape, 1e12))[0])
+
+    class FlowToInfinity(NoisyGroundTruthFlow):
+        def __call__(self, image_r, image_s):
+            prediction = super().__call__(image_r, image_s)
+            flow_r2s = np.where(block[..., None], at_infinity, prediction.flow_r2s)
+            return FlowPrediction(flow_r2s, prediction.flow_s2r, prediction.confidence_r, prediction.confidence_s)
+
+    pipeline = TwoViewSfM(PipelineConfig(refinement=RefinementConfig(iterations=1)), flow_backend=FlowToInfinity(pair))
+    result = pipeline.run(pair.image_r, pair.image_s, pair.K, pair.K)
+    assert not result.failed
+    masked = result.mask_r > 0
+    assert masked[block].mean() > 0.9
+    assert np.all(result.depth_r[block] == 0.0)
+    # elsewhere only pixels of little true parallax (the scene's far wall) may be unknown
+    true_flow = np.asarray(induced_flow(jnp.asarray(pair.T_0to1), pair.K, pair.K, jnp.asarray(pair.depth_r))[0])
+    true_parallax = np.linalg.norm(true_flow - at_infinity, axis=-1)
+    assert np.all(result.depth_r[masked & ~block & (true_parallax >= 2.0)] > 0)
+    assert np.mean(result.depth_r[masked & ~block] > 0) > 0.95
+
+
 def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_function(pair):
     """The mask, round 0 and the refinement rounds, each compiled alone (as
     benchmarks/pipeline_speed.py times them), give refine_initial_pose's masks, poses and depths."""

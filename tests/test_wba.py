@@ -14,6 +14,7 @@ import pytest
 from dtvsfm_jax.geometry import induced_flow, pixel_grid
 from dtvsfm_jax.wba import WBA_SOLVER, WBAConfig, WBAPrior, solve_wba, solve_wba_dense, wba_prior, wba_problem
 from dtvsfm_jax.wba.calibration import CALIBRATIONS, initial_log_focals
+from dtvsfm_jax.wba.closed_form import Direction, depth_determined, translational_parallax
 from solvers import (LoopMode, PoseAndExtras, ProblemData, Status, Unrolled, Variables, damp, gauss_newton_system,
                      newton_step)
 from solvers.compilation import jit as solver_jit
@@ -270,6 +271,40 @@ def test_pure_rotation_gives_finite_correct_rotation():
     assert finite(result)
     assert rotation_error(result.T, s["T"]) < 1e-3
     assert not bool(result.parallax_ok)
+
+
+def test_depths_the_flow_cannot_tell_from_infinity_are_not_determined(x64):
+    """Flow of points at infinity (rotation only) on a block of reference pixels: their depths
+    run off and are flagged; every other site has parallax of several pixels and is determined."""
+    s = scene(**SMALL, noise=0.05)
+    at_infinity, _ = induced_flow(s["T"], s["K"], s["K"], jnp.full_like(s["depth_r"], 1e12))
+    block = np.zeros(s["flow_r"].shape[:2], bool)
+    block[2:6, 3:9] = True
+    flow_r = jnp.where(jnp.asarray(block)[..., None], at_infinity, s["flow_r"])
+    result = run(s, CONVERGE, flow_r=flow_r)
+    determined_r = np.asarray(result.depth_determined_r).reshape(block.shape)
+    assert not determined_r[block].any()
+    assert determined_r[~block].all() and bool(np.asarray(result.depth_determined_s).all())
+    assert np.median(np.asarray(result.depth_r)[block]) > 30 * float(s["depth_r"].max())
+    np.testing.assert_allclose(np.asarray(result.depth_r)[~block], np.asarray(s["depth_r"])[~block], rtol=0.05)
+
+
+def test_depth_determined_is_the_parallax_test_and_excludes_clamped_depths(x64):
+    """Three sites straight ahead of the reference camera, a baseline of 1 along x, f = 100: the
+    parallax is f / Z (100, 10, 0.5 px at Z = 1, 10, 200); the first is held at the lower clamp."""
+    K = jnp.asarray([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    T = jnp.eye(4).at[0, 3].set(1.0)
+    sites = tuple(jnp.full(3, 50.0) for _ in range(4))
+    depth = jnp.asarray([DEFAULT.min_depth, 10.0, 200.0])
+    direction = Direction(T, K, K, sites, jnp.ones(3), depth, False, DEFAULT.min_depth)
+    np.testing.assert_allclose(translational_parallax(direction)[1:], [10.0, 0.5], rtol=1e-12)
+    np.testing.assert_array_equal(depth_determined(direction, 1.0), [False, True, False])
+    np.testing.assert_array_equal(depth_determined(direction, 0.4), [False, True, True])
+
+
+def test_pure_rotation_determines_no_depth():
+    result = run(scene(**SMALL, translation=(0.0, 0.0, 0.0), dtype=jnp.float32), DEFAULT)
+    assert not bool(result.depth_determined_r.any()) and not bool(result.depth_determined_s.any())
 
 
 def test_points_behind_the_camera_are_masked():

@@ -24,9 +24,13 @@ matches) with their own weights; every round re-weights and mixes the extra site
 as it does the pixels' (:func:`.refinement.refine_sites`), so that the rounds do not
 shift the balance between the dense and the sparse evidence.
 
-A pixel's depth is observed only where its weight is positive in at least one round;
-elsewhere the bundle adjustment never moves it from its initial value, and the output
-reports it as 0 ("unknown", the convention of the depth files).
+A pixel's depth is known only where its weight is positive in at least one round
+(elsewhere the bundle adjustment never moves it from its initial value) and the last
+round's solution determines it (its translational parallax is at least
+``WBAConfig.min_site_parallax_px``, :func:`dtvsfm_jax.wba.closed_form.depth_determined`:
+below that the depth cannot be told from infinity, and the solve lets such depths run
+off); elsewhere the output reports it as 0 ("unknown", the convention of the depth files).
+A completion network in the refinement rounds is fed the same known depths.
 """
 
 from __future__ import annotations
@@ -75,7 +79,7 @@ class RefinedGeometry(NamedTuple):
     """Output of :func:`bundle_adjust_and_refine`."""
 
     T: jnp.ndarray
-    depth_r: jnp.ndarray  # (H, W), unit of t (||t|| = 1); 0 where no round observed the pixel
+    depth_r: jnp.ndarray  # (H, W), unit of t (||t|| = 1); 0 where unknown (module docstring)
     depth_s: jnp.ndarray
     parallax_ok: jnp.ndarray
     uncertainty: PoseUncertainty  # of the last round's solution
@@ -199,16 +203,18 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
     focal_prior = _focal_prior(K_r, K_s, wba)
 
-    def referee_depths(T, K_r, K_s, site_depth_r, site_depth_s):
+    def referee_depths(T, K_r, K_s, site_depth_r, site_depth_s, determined_r, determined_s):
         """Per site, the depth of the induced flow: the WBA's, or the network's at ``T`` (and ``K_r``, ``K_s``)."""
         if depth_network is None:
             return site_depth_r, site_depth_s
 
-        def observed_wba(site_depth, weight):  # a completion network's input; 0 = unknown
-            return jnp.where(weight > 0, site_depth[:n_dense].reshape(height, width), 0.0), weight
+        def observed_wba(site_depth, determined, weight):  # a completion network's input; 0 = unknown
+            known = (weight > 0) & determined[:n_dense].reshape(height, width)
+            return jnp.where(known, site_depth[:n_dense].reshape(height, width), 0.0), jnp.where(known, weight, 0.0)
 
-        depth_r, depth_s = network_depths(depth_network, T, K_r, K_s, observed_wba(site_depth_r, forward.weight),
-                                          observed_wba(site_depth_s, backward.weight))
+        depth_r, depth_s = network_depths(depth_network, T, K_r, K_s,
+                                          observed_wba(site_depth_r, determined_r, forward.weight),
+                                          observed_wba(site_depth_s, determined_s, backward.weight))
 
         def at_sites(depth, sites):
             extra_depth, inside = bilinear_sample(depth, sites[0][n_dense:])
@@ -217,32 +223,37 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
         return at_sites(depth_r, sites_r), at_sites(depth_s, sites_s)
 
     def one_round(carry, _):
-        T, K_r, K_s, site_depth_r, site_depth_s = carry
-        referee_r, referee_s = referee_depths(T, K_r, K_s, site_depth_r, site_depth_s)
+        T, K_r, K_s, site_depth_r, site_depth_s, _, _ = carry
+        referee_r, referee_s = referee_depths(*carry)
         refine = partial(refine_sites, to_size=(height, width), sigma=refinement.rbf_sigma, alpha=refinement.flow_mix)
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = _solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s, K_r, K_s,
                                                   focal_prior, wba, n_dense)
-        carry = (solution.T, solution.K_r, solution.K_s, solution.depth_r, solution.depth_s)
-        return carry, (record, last_of(solution), observed)
+        return carry_of(solution), (record, last_of(solution), observed)
+
+    def carry_of(solution):
+        """What the next round starts from."""
+        return (solution.T, solution.K_r, solution.K_s, solution.depth_r, solution.depth_s,
+                solution.depth_determined_r, solution.depth_determined_s)
 
     def last_of(solution):
         """What the result keeps of the last round only."""
         return solution.parallax_ok, solution.uncertainty, solution.K_r, solution.K_s, solution.focal_observed
 
     start = first.solution
-    (T, _, _, site_depth_r, site_depth_s), (history, last, (observed_r, observed_s)) = jax.lax.scan(
-        one_round, (start.T, start.K_r, start.K_s, start.depth_r, start.depth_s), None,
-        length=refinement.iterations)
+    (T, _, _, site_depth_r, site_depth_s, determined_r, determined_s), (history, last, (observed_r, observed_s)) = (
+        jax.lax.scan(one_round, carry_of(start), None, length=refinement.iterations))
     prepend_first = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
     history = jax.tree_util.tree_map(prepend_first, first.record, history)
     parallax, uncertainty, K_r, K_s, focal_observed = jax.tree_util.tree_map(lambda a, b: prepend_first(a, b)[-1],
                                                                              last_of(start), last)
     observed_r = jnp.concatenate([first.observed_r[None], observed_r])
     observed_s = jnp.concatenate([first.observed_s[None], observed_s])
-    depth_r = jnp.where(jnp.any(observed_r, axis=0), site_depth_r[:n_dense], 0.0).reshape(height, width)
-    depth_s = jnp.where(jnp.any(observed_s, axis=0), site_depth_s[:n_dense], 0.0).reshape(height, width)
+    known_r = jnp.any(observed_r, axis=0) & determined_r[:n_dense]
+    known_s = jnp.any(observed_s, axis=0) & determined_s[:n_dense]
+    depth_r = jnp.where(known_r, site_depth_r[:n_dense], 0.0).reshape(height, width)
+    depth_s = jnp.where(known_s, site_depth_s[:n_dense], 0.0).reshape(height, width)
     return RefinedGeometry(T, depth_r, depth_s, parallax, uncertainty, K_r, K_s, focal_observed, history)
 
 

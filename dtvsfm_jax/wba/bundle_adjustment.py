@@ -57,8 +57,8 @@ import jax
 import jax.numpy as jnp
 
 from dtvsfm_jax.geometry import backproject, pixel_grid, project, transform_points
-from dtvsfm_jax.wba.closed_form import (Direction, ReducedShare, direction_blocks, direction_cost, direction_reduced,
-                                        direction_terms, direction_trial, translational_parallax)
+from dtvsfm_jax.wba.closed_form import (Direction, ReducedShare, depth_determined, direction_blocks, direction_cost,
+                                        direction_reduced, direction_terms, direction_trial, translational_parallax)
 from dtvsfm_jax.wba.calibration import PRIOR_DOMINATES, focal_columns, initial_log_focals, intrinsics
 from dtvsfm_jax.wba.config import WBAConfig
 from dtvsfm_jax.wba.covariance import PoseUncertainty, pose_uncertainty
@@ -77,7 +77,10 @@ class WBAResult(NamedTuple):
     globals at the solution and its standard deviations (:mod:`dtvsfm_jax.wba.covariance`);
     ``K_r``, ``K_s`` the intrinsics at the solution (the given ones where K is known);
     ``focal_observed`` ``(k,)`` False for a focal length the prior rather than the data
-    decided (or without a covariance).
+    decided (or without a covariance); ``depth_determined_r`` ``(N_r,)`` and
+    ``depth_determined_s`` ``(N_s,)`` whether each site's depth is determined by its flow
+    (:func:`dtvsfm_jax.wba.closed_form.depth_determined`; a property of the geometry at the solution, whatever the
+    site's weight).
     """
 
     T: jnp.ndarray
@@ -92,6 +95,8 @@ class WBAResult(NamedTuple):
     K_r: jnp.ndarray
     K_s: jnp.ndarray
     focal_observed: jnp.ndarray
+    depth_determined_r: jnp.ndarray
+    depth_determined_s: jnp.ndarray
 
 
 class WBAPrior(NamedTuple):
@@ -392,13 +397,20 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
     # without data, the start itself (rescaling it again would move it by an ulp)
     T, (depth_r, depth_s) = jax.tree_util.tree_map(lambda a, b: jnp.where(no_data, a, b), (T0, x0.locals), (T, depths))
     K_r_hat, K_s_hat = intrinsics(solution.x.globals.extra, K_r, K_s, config.calibration)
-    forward = Direction(T=jax.lax.stop_gradient(T), K_a=jax.lax.stop_gradient(K_r_hat),
-                        K_b=jax.lax.stop_gradient(K_s_hat), sites=sites_r[0], weights=sites_r[1],
-                        depth=jax.lax.stop_gradient(depth_r), backward=False, min_depth=config.min_depth)
+    # the solver's own scale (parallax does not depend on it), where a clamped depth equals min_depth exactly
+    fixed = jax.lax.stop_gradient
+    solved_T, (solved_r, solved_s) = solution.x.globals.pose, solution.x.locals
+    forward, backward = (Direction(T=fixed(solved_T), K_a=fixed(K_a), K_b=fixed(K_b), sites=sites[0],
+                                   weights=sites[1], depth=fixed(depth), backward=is_backward,
+                                   min_depth=config.min_depth)
+                         for K_a, K_b, sites, depth, is_backward in ((K_r_hat, K_s_hat, sites_r, solved_r, False),
+                                                                     (K_s_hat, K_r_hat, sites_s, solved_s, True)))
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
     uncertainty = solution_uncertainty(problem, solution.x, data, solution.cost, config)
     return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations, solution.status,
-                     parallax, uncertainty, K_r_hat, K_s_hat, _focal_observed(uncertainty, prior))
+                     parallax, uncertainty, K_r_hat, K_s_hat, _focal_observed(uncertainty, prior),
+                     depth_determined(forward, config.min_site_parallax_px),
+                     depth_determined(backward, config.min_site_parallax_px))
 
 
 def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, depth_r_init=None,

@@ -244,6 +244,25 @@ def translational_parallax(direction: Direction):
     return jnp.sqrt((u - u_rot) ** 2 + (v - v_rot) ** 2)
 
 
+def depth_determined(direction: Direction, min_site_parallax_px):
+    """Per site, whether the flow determines its depth: ``|pi(A Z m + c) - pi(A Z m)| >= min_site_parallax_px``.
+
+    The translational parallax of a site is how far its depth moves its projection from
+    where the point at infinity in the same direction projects. Moving the inverse depth
+    ``1 / Z`` by ``delta`` moves the projection by about ``parallax * delta * Z``, so a flow
+    error of ``sigma`` pixels is a relative depth error of about ``sigma / parallax``: below
+    a pixel of parallax, flow with pixel-sized errors cannot tell the depth from infinity.
+    Such sites are where the solve lets depths run off (their cost falls as ``Z -> inf``
+    when the flow points slightly "beyond infinity"); their depth is reported as unknown.
+    Nor is a site behind camera ``b``, one whose depth is not finite, or one held at the
+    lower clamp ``min_depth`` (a bound the solve ran into, not a minimum of the cost).
+    """
+    _, _, _, X = _camera_points(direction)
+    in_front = X[2] > direction.min_depth
+    free = jnp.isfinite(direction.depth) & (direction.depth > direction.min_depth)
+    return (translational_parallax(direction) >= min_site_parallax_px) & in_front & free
+
+
 def direction_blocks(direction: Direction) -> DirectionBlocks:
     """The Gauss-Newton blocks ``(H_pp, H_pd, H_dd, g_p, g_d)`` and the cost of one direction."""
     J_u, J_v, J_u_Z, J_v_Z, e_u, e_v, w = direction_terms(direction)

@@ -31,6 +31,9 @@ class WBAConfig:
       min_depth: lower clamp of the depths and the in-front test.
       jacobian: "closed_form" or "autodiff" (reference).
       min_parallax_px: threshold of the ``parallax_ok`` flag (pixels).
+      min_site_parallax_px: a site's depth counts as determined by its flow where its
+        translational parallax is at least this (pixels;
+        :func:`dtvsfm_jax.wba.closed_form.depth_determined`).
       calibration: "known" (``K_r``, ``K_s`` fixed), "shared_focal" or "two_focals"
         (:mod:`dtvsfm_jax.wba.calibration`).
       focal_prior_weight: strength of the weak focal prior, per unit of total weight
@@ -43,6 +46,7 @@ class WBAConfig:
     min_depth: float = MIN_DEPTH
     jacobian: str = "closed_form"
     min_parallax_px: float = 0.5
+    min_site_parallax_px: float = 1.0
     calibration: str = "known"
     focal_prior_weight: float = 1e-4
 
@@ -51,5 +55,7 @@ class WBAConfig:
             raise ValueError(f"WBAConfig.jacobian must be 'closed_form' or 'autodiff', got {self.jacobian!r}")
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"WBAConfig.calibration must be one of {CALIBRATIONS}, got {self.calibration!r}")
+        if not self.min_site_parallax_px >= 0:
+            raise ValueError(f"WBAConfig.min_site_parallax_px must be non-negative, got {self.min_site_parallax_px}")
         if not self.focal_prior_weight > 0:
             raise ValueError(f"WBAConfig.focal_prior_weight must be positive, got {self.focal_prior_weight}")
