@@ -179,11 +179,13 @@ def test_pipeline_options_reach_the_config():
     config = config_from_args(parser.parse_args(
         ["--refinement-depth", "network", "--rbf-sigma", "0.5", "--ransac-polish-iterations", "0",
          "--wba-depth-start", "ones", "--refinement-iterations", "2", "--forward-only", "--ransac-seed", "4",
-         "--calibration", "two_focals", "--focal-prior", "80"]))
+         "--calibration", "two_focals", "--focal-prior", "80", "--no-plane-hypotheses"]))
     assert (config.refinement.depth, config.refinement.rbf_sigma, config.ransac.polish_iterations,
             config.wba_depth_start, config.refinement.iterations, config.use_backward_flow,
-            config.seed, config.wba.calibration, config.focal_prior) == ("network", 0.5, 0, "ones", 2, False, 4,
-                                                                         "two_focals", 80.0)
+            config.seed, config.wba.calibration, config.focal_prior,
+            config.ransac.estimator.homography_hypotheses) == ("network", 0.5, 0, "ones", 2, False, 4, "two_focals",
+                                                               80.0, False)
+    assert config_from_args(parser.parse_args([])).ransac.estimator.homography_hypotheses
     assert config.ransac_backend == "opencv" and config.mask == PipelineConfig().mask
     config = config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-polish-iterations", "7",
                                                  "--wba-iterations", "3", "--gamma", "0.2"]))

@@ -60,6 +60,9 @@ PIPELINE_OPTIONS = (
     PipelineOption("--ransac-polish-iterations", {"opencv": "ransac.polish_iterations", "jax": "ransac.polish_iterations"},
                    "Levenberg-Marquardt iterations polishing the RANSAC pose on the MSAC cost; 0 keeps the "
                    "estimator's pose, as in the paper"),
+    PipelineOption("--no-plane-hypotheses", {"opencv": "ransac.estimator.homography_hypotheses"},
+                   "do not let the poses of the dominant plane's homography compete with the opencv RANSAC "
+                   "backend's essential-matrix pose", value=False),
     PipelineOption("--gamma", "mask.gamma", "confidence threshold"),
     PipelineOption("--wba-iterations", "wba.solver.max_iterations", "iterations of each bundle adjustment"),
     PipelineOption("--wba-depth-start", "wba_depth_start",

@@ -8,8 +8,10 @@ succeeded, the sample's size, the inlier count, the inlier flags of the sparse m
 (which :func:`.post_flow.refine_initial_pose` keeps as extra WBA sites).
 
 * :func:`host_initial_pose`: numpy on the host; OpenCV's or poselib's estimator
-  (:mod:`dtvsfm_jax.pose.host_estimator`), then :func:`dtvsfm_jax.pose.polish.polish_relative_pose`.
-  The sample is drawn with ``numpy.random.default_rng(config.seed)``.
+  (:mod:`dtvsfm_jax.pose.host_estimator`), then :func:`dtvsfm_jax.pose.polish.polish_relative_pose`;
+  the poses of the sample's dominant homography compete with the estimator's after their
+  own polish (:mod:`dtvsfm_jax.pose.homography_hypotheses`; the flag ``pose_hypothesis``
+  says which won). The sample is drawn with ``numpy.random.default_rng(config.seed)``.
 * :func:`jax_initial_pose`: pure JAX with static shapes; the RANSAC of
   :mod:`dtvsfm_jax.pose.ransac`, whose last stage is the same polish. The sample is drawn
   with a JAX key.
@@ -193,10 +195,11 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
     if _focal_is_given(K_r, config):
         start = starting_intrinsics(K_r, K_s, (width, height), config)
         polished = estimate_and_polish(points_r, points_s, start[0], start[1], ransac.estimator,
-                                       ransac.polish_iterations)
+                                       ransac.polish_iterations, config.seed)
         estimate = polished.estimate
         T, inliers, success, message = polished.T, polished.inliers, estimate.success, estimate.message
         method, fallback = estimate.method, bool(estimate.fallback_used)
+        flags.update(pose_hypothesis=polished.hypothesis)
     else:
         # the fundamental matrix's RANSAC gives Bougnoux's candidates; the search picks the focal length
         fundamental = estimate_fundamental_opencv(points_r, points_s, ransac.estimator, seed=config.seed)

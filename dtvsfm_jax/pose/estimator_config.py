@@ -31,7 +31,12 @@ class EssentialEstimatorConfig:
     returns no ``E``, ``None`` disables the fallback. ``threshold_px`` is the Sampson /
     epipolar distance in pixels, ``confidence`` the success probability,
     ``max_iterations`` the estimator's hypothesis budget and ``min_points`` the fewest
-    inliers of a successful estimate.
+    inliers of a successful estimate. ``homography_hypotheses``: where the estimate is
+    polished (:func:`~dtvsfm_jax.pose.host_estimator.estimate_and_polish`), also polish the
+    poses of the correspondences' dominant homography and keep the lowest MSAC cost
+    (:mod:`dtvsfm_jax.pose.homography_hypotheses`: on a scene dominated by one plane the
+    essential matrix is degenerate and RANSAC can keep a pose that misreads the points
+    off the plane).
     """
 
     method: str = "ransac"
@@ -40,6 +45,7 @@ class EssentialEstimatorConfig:
     confidence: float = 0.99
     max_iterations: int = 1000
     min_points: int = MINIMAL_POINTS
+    homography_hypotheses: bool = True
 
     def __post_init__(self):
         if self.method not in ESTIMATOR_METHODS:

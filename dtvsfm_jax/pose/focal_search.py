@@ -22,7 +22,11 @@ Why not Bougnoux's formula alone: it is exact for a noise-free ``F``, but on the
 flow of indoor scenes the fundamental-matrix RANSAC fits a poorly constrained ``F`` (a
 dominant plane leaves it nearly degenerate, and the formula is sensitive to errors in
 ``F`` and to the principal point), while the essential-matrix RANSAC at each candidate
-uses the five-point solver, which a plane does not defeat. The search is no guarantee
+uses the five-point solver, which a plane does not defeat. The profile is that of the
+essential matrix alone; where ``config.homography_hypotheses`` is set, the dominant
+plane's poses compete with it only at the chosen focal length
+(:mod:`dtvsfm_jax.pose.homography_hypotheses`), so that the profile stays one smooth
+function of ``f``. The search is no guarantee
 either: where the rotation is small the profile ``C(f)`` is flat and noise decides its
 minimum; the bundle adjustment then refines the start
 (:mod:`dtvsfm_jax.wba.calibration`).
@@ -76,11 +80,15 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     grid = np.geomspace(low, high, SEARCH_POINTS)
     extra = [f for f in extra_candidates if np.isfinite(f) and low <= f <= high]
     tried = {}  # focal length -> PolishedEstimate
+    profile_config = dataclasses.replace(config, homography_hypotheses=False)
 
-    def evaluate(focal: float) -> float:
+    def polished_at(focal: float, estimator: EssentialEstimatorConfig):
         K = np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
         cv2.setRNGSeed(int(seed))
-        tried[focal] = estimate_and_polish(points_r, points_s, K, K, config, polish_iterations)
+        return estimate_and_polish(points_r, points_s, K, K, estimator, polish_iterations, seed)
+
+    def evaluate(focal: float) -> float:
+        tried[focal] = polished_at(focal, profile_config)
         return tried[focal].cost
 
     grid_costs = np.array([evaluate(float(f)) for f in grid])
@@ -100,6 +108,8 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     costs = np.array([tried[f].cost for f in candidates])
     best = float(candidates[np.argmin(costs)]) if bracketed else float(fallback)
     chosen = tried[best]
+    if config.homography_hypotheses and np.isfinite(chosen.cost):
+        chosen = polished_at(best, config)
     if not np.isfinite(chosen.cost):
         return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed,
                            chosen.estimate.method, candidates, costs)

@@ -36,7 +36,10 @@ Fewer than ``min_points`` poselib inliers (or its zero-translation "no solution"
 failure, as for OpenCV.
 
 :func:`estimate_and_polish` is the estimate followed by the MSAC polish of
-:mod:`dtvsfm_jax.pose.polish`, with the polished pose's MSAC cost.
+:mod:`dtvsfm_jax.pose.polish`, with the polished pose's MSAC cost; with
+``homography_hypotheses`` it also polishes the poses of the dominant plane's homography
+(:mod:`dtvsfm_jax.pose.homography_hypotheses`, the essential matrix's degeneracy on planar
+scenes) and keeps the lowest cost.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ import numpy as np
 
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import MINIMAL_POINTS, OPENCV_METHOD_NAMES, EssentialEstimatorConfig
+from dtvsfm_jax.pose.homography_hypotheses import homography_pose_candidates
 from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.validation import check_intrinsics
 
@@ -233,21 +237,40 @@ class PolishedEstimate(NamedTuple):
     ``estimate`` the estimator's :class:`RelativePoseEstimate`; ``T`` ``(4, 4)`` and
     ``inliers`` ``(N,)`` as :func:`~dtvsfm_jax.pose.polish.polish_relative_pose` gives them
     (the estimator's own inliers where nothing was polished); ``cost`` ``sum_i min(d_i^2,
-    tau^2)`` (px^2) of ``T``, ``inf`` where the estimator failed.
+    tau^2)`` (px^2) of ``T``, ``inf`` where the estimator failed; ``hypothesis`` where ``T``
+    came from: "essential" (the estimator's pose) or "homography" (a pose of the dominant
+    plane, :mod:`dtvsfm_jax.pose.homography_hypotheses`, of lower cost).
     """
 
     estimate: RelativePoseEstimate
     T: np.ndarray
     inliers: np.ndarray
     cost: float
+    hypothesis: str = "essential"
 
 
-def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig,
-                        iterations: int) -> PolishedEstimate:
-    """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish."""
+def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig, iterations: int,
+                        seed: int = 0) -> PolishedEstimate:
+    """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish.
+
+    With ``config.homography_hypotheses`` the poses of the dominant homography
+    (:func:`~dtvsfm_jax.pose.homography_hypotheses.homography_pose_candidates`, its RANSAC
+    seeded with ``seed``) are polished as well, and the lowest MSAC cost wins (the first,
+    the estimator's, on a tie). Only a successful estimate is polished: where the
+    estimator fails, so does this.
+    """
     estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
     if not estimate.success:
         return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
     T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
                                             iterations)
-    return PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
+    best = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
+    if not config.homography_hypotheses:
+        return best
+    for candidate in homography_pose_candidates(points_r, points_s, K_r, K_s, config.threshold_px, config.confidence,
+                                                config.max_iterations, seed):
+        T, inliers, cost = polish_relative_pose(candidate, points_r, points_s, K_r, K_s, config.threshold_px,
+                                                iterations)
+        if cost < best.cost:
+            best = PolishedEstimate(estimate, T, inliers, cost, "homography")
+    return best

@@ -1,0 +1,90 @@
+"""Pose hypotheses of the dominant plane (dtvsfm_jax.pose.homography_hypotheses) and their place in the polish."""
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+
+from dtvsfm_jax.metrics.pose import pose_error
+from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.homography_hypotheses import homography_pose_candidates
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish
+from solvers.lie import se3_exp
+
+K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def true_pose():
+    T = np.asarray(se3_exp(jnp.asarray([0.6, 0.05, 0.2, 0.05, -0.3, 0.04])), np.float64)
+    T[:3, 3] /= np.linalg.norm(T[:3, 3])
+    return T
+
+
+def project(points):
+    pixels = points @ K.T
+    return pixels[:, :2] / pixels[:, 2:]
+
+
+def planar_scene(seed, n_plane=300, n_off=15, noise_px=0.3):
+    """Points on the tilted plane ``z = 4 + 0.3 x + 0.2 y``, ``n_off`` points off it, Gaussian pixel noise."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-2, 2, (n_plane, 2))
+    plane = np.c_[xy, 4 + 0.3 * xy[:, 0] + 0.2 * xy[:, 1]]
+    off = np.c_[rng.uniform(-2, 2, (n_off, 2)), rng.uniform(2, 7, n_off)]
+    points = np.concatenate([plane, off])
+    T = true_pose()
+    pixels_r = project(points) + rng.normal(0, noise_px, (len(points), 2))
+    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, noise_px, (len(points), 2))
+    return pixels_r, pixels_s, T
+
+
+def test_one_candidate_of_a_noise_free_plane_is_the_true_pose():
+    pixels_r, pixels_s, T = planar_scene(0, n_off=0, noise_px=0.0)
+    candidates = homography_pose_candidates(pixels_r, pixels_s, K, K, 1.0, 0.99, 1000, seed=0)
+    assert 1 <= len(candidates) <= 2
+    errors = [pose_error(candidate, T, sign_ambiguous=False) for candidate in candidates]
+    assert min(float(e.rotation) for e in errors) < 1e-4 and min(float(e.translation) for e in errors) < 1e-3
+    for candidate in candidates:
+        np.testing.assert_allclose(np.linalg.norm(candidate[:3, 3]), 1.0, rtol=1e-12)
+        np.testing.assert_allclose(candidate[:3, :3] @ candidate[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_too_few_correspondences_give_no_candidate():
+    pixels_r, pixels_s, _ = planar_scene(0)
+    assert homography_pose_candidates(pixels_r[:3], pixels_s[:3], K, K, 1.0, 0.99, 1000, seed=0) == []
+
+
+def test_the_plane_hypotheses_recover_the_pose_where_the_essential_matrix_alone_may_not():
+    """Ten planar scenes with 15 points off the plane: with the plane's poses competing, every
+    polished pose is within a fraction of a degree, and its MSAC cost is never above the
+    essential matrix's alone."""
+    for seed in range(10):
+        pixels_r, pixels_s, T = planar_scene(seed)
+        outcome = {}
+        for hypotheses in (False, True):
+            cv2.setRNGSeed(seed)
+            outcome[hypotheses] = estimate_and_polish(pixels_r, pixels_s, K, K,
+                                                      EssentialEstimatorConfig(homography_hypotheses=hypotheses), 10,
+                                                      seed)
+        error = pose_error(outcome[True].T, T, sign_ambiguous=False)
+        assert float(error.rotation) < 0.2 and float(error.translation) < 1.0, seed
+        assert outcome[True].cost <= outcome[False].cost
+        assert outcome[False].hypothesis == "essential"
+
+
+def test_without_a_dominant_plane_a_plane_hypothesis_wins_only_by_polishing_to_the_same_pose():
+    """Points at depths 2 to 8: the homography fits few of them; whichever hypothesis wins, the
+    pose is the essential matrix's polished pose (to the polish's tolerance) and as accurate."""
+    rng = np.random.default_rng(5)
+    points = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(2, 8, 300)]
+    T = true_pose()
+    pixels_r = project(points) + rng.normal(0, 0.3, (300, 2))
+    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (300, 2))
+    cv2.setRNGSeed(0)
+    plain = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(homography_hypotheses=False), 10)
+    cv2.setRNGSeed(0)
+    with_plane = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10)
+    assert with_plane.cost <= plain.cost <= 1.001 * with_plane.cost
+    moved = pose_error(with_plane.T, plain.T, sign_ambiguous=False)
+    assert float(moved.rotation) < 0.01 and float(moved.translation) < 0.05
+    error = pose_error(with_plane.T, T, sign_ambiguous=False)
+    assert float(error.rotation) < 0.2 and float(error.translation) < 1.0
