@@ -26,8 +26,9 @@ post-flow stages are run in every configuration of the table:
   random, and on the 15 ScanNet pairs the seed alone moves AUC@5 by several points, so a
   difference between rows smaller than this spread is not evidence;
 * the best row with the pure-JAX RANSAC (:mod:`dtvsfm_jax.pose.ransac`, the batched path's,
-  with 128 plane-and-parallax hypotheses) instead of OpenCV's, and with poselib's
-  LO-RANSAC where poselib is installed;
+  with 128 plane-and-parallax hypotheses) instead of OpenCV's, without the dominant
+  plane's pose hypotheses beside OpenCV's (:mod:`dtvsfm_jax.pose.homography_hypotheses`),
+  and with poselib's LO-RANSAC where poselib is installed;
 * on synthetic pairs, the ceiling of the refinement's re-weighting: the best row with each
   confidence multiplied by ``exp(-|Y - Y_true|^2 / (2 sigma^2))`` (``rbf_sigma``, and 0
   where the true flow leaves the other view), the weights a perfect induced flow would give
@@ -214,6 +215,8 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     add_row(f"{best_name}, 0 refinement iterations, JAX RANSAC backend",
             run_rows(replace_fields(unrefined, {"ransac": dataclasses.replace(JAX_RANSAC, num_plane_hypotheses=128)})),
             lambda p: p[1][0])
+    add_row(f"{best_name}, 0 refinement iterations, without the plane hypotheses",
+            run_rows(replace_fields(unrefined, {"ransac.estimator.homography_hypotheses": False})), lambda p: p[1][0])
     if importlib.util.find_spec("poselib") is not None:
         add_row(f"{best_name}, 0 refinement iterations, poselib estimator",
                 run_rows(replace_fields(unrefined, {"ransac.estimator.method": "poselib"})), lambda p: p[1][0])

@@ -56,7 +56,9 @@ def test_too_few_correspondences_give_no_candidate():
 def test_the_plane_hypotheses_recover_the_pose_where_the_essential_matrix_alone_may_not():
     """Ten planar scenes with 15 points off the plane: with the plane's poses competing, every
     polished pose is within a fraction of a degree, and its MSAC cost is never above the
-    essential matrix's alone."""
+    essential matrix's alone, which keeps the plane's wrong reading on some of them (with
+    OpenCV 5.1: 5 of the 10, 15 deg and 90 deg off)."""
+    wrong_without = 0
     for seed in range(10):
         pixels_r, pixels_s, T = planar_scene(seed)
         outcome = {}
@@ -69,6 +71,8 @@ def test_the_plane_hypotheses_recover_the_pose_where_the_essential_matrix_alone_
         assert float(error.rotation) < 0.2 and float(error.translation) < 1.0, seed
         assert outcome[True].cost <= outcome[False].cost
         assert outcome[False].hypothesis == "essential"
+        wrong_without += float(pose_error(outcome[False].T, T, sign_ambiguous=False).rotation) > 5.0
+    assert wrong_without >= 1
 
 
 def test_without_a_dominant_plane_a_plane_hypothesis_wins_only_by_polishing_to_the_same_pose():
