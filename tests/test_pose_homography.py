@@ -75,9 +75,10 @@ def test_the_plane_hypotheses_recover_the_pose_where_the_essential_matrix_alone_
     assert wrong_without >= 1
 
 
-def test_without_a_dominant_plane_a_plane_hypothesis_wins_only_by_polishing_to_the_same_pose():
-    """Points at depths 2 to 8: the homography fits few of them; whichever hypothesis wins, the
-    pose is the essential matrix's polished pose (to the polish's tolerance) and as accurate."""
+def test_without_a_dominant_plane_the_essential_pose_is_kept():
+    """Points at depths 2 to 8: the homography fits few of them. Its hypothesis polishes into the
+    essential pose's neighbourhood (with a lower cost by a hair, here) and is the same solution,
+    so the estimator's polished pose is returned unchanged."""
     rng = np.random.default_rng(5)
     points = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(2, 8, 300)]
     T = true_pose()
@@ -87,8 +88,7 @@ def test_without_a_dominant_plane_a_plane_hypothesis_wins_only_by_polishing_to_t
     plain = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(homography_hypotheses=False), 10)
     cv2.setRNGSeed(0)
     with_plane = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10)
-    assert with_plane.cost <= plain.cost <= 1.001 * with_plane.cost
-    moved = pose_error(with_plane.T, plain.T, sign_ambiguous=False)
-    assert float(moved.rotation) < 0.01 and float(moved.translation) < 0.05
+    assert with_plane.hypothesis == "essential" and with_plane.cost == plain.cost
+    np.testing.assert_array_equal(with_plane.T, plain.T)
     error = pose_error(with_plane.T, T, sign_ambiguous=False)
     assert float(error.rotation) < 0.2 and float(error.translation) < 1.0

@@ -12,10 +12,12 @@ reading: a pose tens of degrees off that still fits most correspondences to a pi
 :func:`homography_pose_candidates` returns both readings, with ``||t|| = 1``.
 
 The caller (:func:`dtvsfm_jax.pose.host_estimator.estimate_and_polish`) polishes them and
-the essential matrix's pose on the same correspondences and keeps the lowest MSAC cost,
-so that the off-plane correspondences decide between the plane's readings and the
-essential matrix's pose under one cost, after each has been refined. On a scene without
-a dominant plane the candidates explain only the homography's few inliers and lose.
+the essential matrix's pose on the same correspondences; a candidate that is another
+solution (its rotation more than ``DISTINCT_ROTATION_DEG`` from the essential pose's) of
+lower MSAC cost replaces it, so that the off-plane correspondences decide between the
+plane's readings under one cost, after each has been refined. On a scene without a
+dominant plane the candidates explain only the homography's few inliers and lose, or
+polish into the essential pose's neighbourhood and are the same solution.
 
 Conventions: ``T_0to1`` maps reference-camera points to source-camera points,
 ``X_s = R X_r + t``. OpenCV's RANSAC draws from its process-global generator, seeded here

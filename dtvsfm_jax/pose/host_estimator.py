@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 
 from dtvsfm_jax.errors import InputError
@@ -55,6 +56,7 @@ from dtvsfm_jax.pose.estimator_config import MINIMAL_POINTS, OPENCV_METHOD_NAMES
 from dtvsfm_jax.pose.homography_hypotheses import homography_pose_candidates
 from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.validation import check_intrinsics
+from solvers.lie import so3_log
 
 #: OpenCV's robust estimators by the configuration's names.
 OPENCV_METHODS = dict(zip(OPENCV_METHOD_NAMES, (cv2.RANSAC, cv2.LMEDS, cv2.USAC_DEFAULT, cv2.USAC_ACCURATE, cv2.USAC_FAST,
@@ -231,6 +233,11 @@ def estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, weights=None,
     return success(method, fallback_used, R, t, inliers, num_in_front, message)
 
 
+#: A plane hypothesis whose polished rotation is within this angle (degrees) of the estimator's polished pose is
+#: the same solution (:func:`estimate_and_polish`); the two readings of a plane lie tens of degrees apart.
+DISTINCT_ROTATION_DEG = 5.0
+
+
 class PolishedEstimate(NamedTuple):
     """:func:`estimate_and_polish`'s result: the estimator's verdict, the polished pose, its inliers and MSAC cost.
 
@@ -238,8 +245,8 @@ class PolishedEstimate(NamedTuple):
     ``inliers`` ``(N,)`` as :func:`~dtvsfm_jax.pose.polish.polish_relative_pose` gives them
     (the estimator's own inliers where nothing was polished); ``cost`` ``sum_i min(d_i^2,
     tau^2)`` (px^2) of ``T``, ``inf`` where the estimator failed; ``hypothesis`` where ``T``
-    came from: "essential" (the estimator's pose) or "homography" (a pose of the dominant
-    plane, :mod:`dtvsfm_jax.pose.homography_hypotheses`, of lower cost).
+    came from: "essential" (the estimator's pose) or "homography" (a distinct pose of the
+    dominant plane, :mod:`dtvsfm_jax.pose.homography_hypotheses`, of lower cost).
     """
 
     estimate: RelativePoseEstimate
@@ -255,22 +262,27 @@ def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimator
 
     With ``config.homography_hypotheses`` the poses of the dominant homography
     (:func:`~dtvsfm_jax.pose.homography_hypotheses.homography_pose_candidates`, its RANSAC
-    seeded with ``seed``) are polished as well, and the lowest MSAC cost wins (the first,
-    the estimator's, on a tie). Only a successful estimate is polished: where the
-    estimator fails, so does this.
+    seeded with ``seed``) are polished as well. One replaces the estimator's pose only where
+    it is another solution, its rotation more than :data:`DISTINCT_ROTATION_DEG` from the
+    estimator's polished one, and of lower MSAC cost (the lowest such wins). A plane
+    hypothesis that polishes into the estimator's neighbourhood is the same solution
+    refined from another start: the sample's cost then ranks two nearby poses by noise,
+    and the bundle adjustment refines either. Only a successful estimate is polished: where
+    the estimator fails, so does this.
     """
     estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
     if not estimate.success:
         return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
     T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
                                             iterations)
-    best = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
+    essential = best = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
     if not config.homography_hypotheses:
         return best
     for candidate in homography_pose_candidates(points_r, points_s, K_r, K_s, config.threshold_px, config.confidence,
                                                 config.max_iterations, seed):
         T, inliers, cost = polish_relative_pose(candidate, points_r, points_s, K_r, K_s, config.threshold_px,
                                                 iterations)
-        if cost < best.cost:
+        apart_deg = np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T[:3, :3] @ essential.T[:3, :3].T)))))
+        if cost < best.cost and apart_deg > DISTINCT_ROTATION_DEG:
             best = PolishedEstimate(estimate, T, inliers, cost, "homography")
     return best
