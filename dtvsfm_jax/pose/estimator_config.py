@@ -33,10 +33,10 @@ class EssentialEstimatorConfig:
     ``max_iterations`` the estimator's hypothesis budget and ``min_points`` the fewest
     inliers of a successful estimate. ``homography_hypotheses``: where the estimate is
     polished (:func:`~dtvsfm_jax.pose.host_estimator.estimate_and_polish`), also polish the
-    poses of the correspondences' dominant homography and keep the lowest MSAC cost
-    (:mod:`dtvsfm_jax.pose.homography_hypotheses`: on a scene dominated by one plane the
-    essential matrix is degenerate and RANSAC can keep a pose that misreads the points
-    off the plane).
+    poses of the correspondences' dominant homography, and let one that is another solution
+    of lower MSAC cost replace the estimator's
+    (:mod:`dtvsfm_jax.pose.homography_hypotheses`: on a scene dominated by one plane both
+    readings of its homography explain the plane, and RANSAC can keep the wrong one).
     """
 
     method: str = "ransac"

@@ -38,8 +38,8 @@ failure, as for OpenCV.
 :func:`estimate_and_polish` is the estimate followed by the MSAC polish of
 :mod:`dtvsfm_jax.pose.polish`, with the polished pose's MSAC cost; with
 ``homography_hypotheses`` it also polishes the poses of the dominant plane's homography
-(:mod:`dtvsfm_jax.pose.homography_hypotheses`, the essential matrix's degeneracy on planar
-scenes) and keeps the lowest cost.
+(:mod:`dtvsfm_jax.pose.homography_hypotheses`, the essential matrix's ambiguity on planar
+scenes); one that is another solution of lower cost replaces the estimator's pose.
 """
 
 from __future__ import annotations
