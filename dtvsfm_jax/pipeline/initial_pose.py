@@ -198,8 +198,7 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
                                        ransac.polish_iterations, config.seed)
         estimate = polished.estimate
         T, inliers, success, message = polished.T, polished.inliers, estimate.success, estimate.message
-        method, fallback = estimate.method, bool(estimate.fallback_used)
-        flags.update(pose_hypothesis=polished.hypothesis)
+        method, fallback, hypothesis = estimate.method, bool(estimate.fallback_used), polished.hypothesis
     else:
         # the fundamental matrix's RANSAC gives Bougnoux's candidates; the search picks the focal length
         fundamental = estimate_fundamental_opencv(points_r, points_s, ransac.estimator, seed=config.seed)
@@ -211,11 +210,12 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
         start = starting_intrinsics(K_r, K_s, (width, height), config,
                                     search.focal if search.success and search.bracketed else None)
         T, inliers, success, method, fallback = search.T_0to1, search.inlier_mask, search.success, search.method, False
+        hypothesis = search.hypothesis
         message = "" if success else "no essential matrix at any searched focal length"
         flags.update(bougnoux_focals=[f for f in bougnoux if np.isfinite(f)],
                      fundamental_inliers=int(fundamental.inlier_mask.sum()))
     flags.update(ransac_method=method, ransac_fallback=fallback, ransac_message=message,
-                 num_inliers=int(inliers.sum()))
+                 num_inliers=int(inliers.sum()), pose_hypothesis=hypothesis)
     if not success:
         return result(np.eye(4), False, 0, f"RANSAC failed: {message}", start)
     sparse_inliers[:used_sparse] = inliers[count - used_sparse:]

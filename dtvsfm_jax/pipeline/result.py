@@ -57,8 +57,8 @@ class TwoViewResult:
       timings_ms: wall time per stage in milliseconds.
       flags: what happened on the way: ``ransac_method``, ``ransac_fallback`` (the USAC
         fallback after an OpenCV ``solvePoly`` assertion), ``pose_hypothesis`` (host
-        backend with known focal lengths: "essential" or "homography", which polished
-        hypothesis gave the initial pose), ``wba_status`` (the solver's
+        backend: "essential" or "homography", which polished hypothesis gave the initial
+        pose), ``wba_status`` (the solver's
         status name), ``parallax_ok``, ``num_correspondences``, ``num_inliers``,
         ``depth_source``.
       failed: True when no pose could be estimated; ``failure_reason`` says why, and the

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.host_estimator import estimate_and_polish
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish, with_plane_hypotheses
 
 #: The searched focal lengths, in units of the longer image side.
 SEARCH_RANGE = (0.4, 2.8)
@@ -54,7 +54,8 @@ class FocalSearch:
     ``success`` False where no candidate gave a pose (``T`` the identity, ``focal`` NaN);
     ``bracketed`` False where the least cost lay at an end of the grid and the fallback
     was returned; ``candidates`` and ``costs`` the searched focal lengths (pixels) and
-    their MSAC costs (``inf`` where the RANSAC failed).
+    their MSAC costs (``inf`` where the RANSAC failed); ``hypothesis`` the chosen pose's
+    :attr:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate.hypothesis`.
     """
 
     focal: float
@@ -65,6 +66,7 @@ class FocalSearch:
     method: str
     candidates: np.ndarray
     costs: np.ndarray
+    hypothesis: str = "essential"
 
 
 def search_focal(points_r, points_s, principal, image_size: tuple[int, int], config: EssentialEstimatorConfig,
@@ -82,13 +84,13 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     tried = {}  # focal length -> PolishedEstimate
     profile_config = dataclasses.replace(config, homography_hypotheses=False)
 
-    def polished_at(focal: float, estimator: EssentialEstimatorConfig):
-        K = np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
-        cv2.setRNGSeed(int(seed))
-        return estimate_and_polish(points_r, points_s, K, K, estimator, polish_iterations, seed)
+    def intrinsics(focal: float) -> np.ndarray:
+        return np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
 
     def evaluate(focal: float) -> float:
-        tried[focal] = polished_at(focal, profile_config)
+        cv2.setRNGSeed(int(seed))
+        K = intrinsics(focal)
+        tried[focal] = estimate_and_polish(points_r, points_s, K, K, profile_config, polish_iterations)
         return tried[focal].cost
 
     grid_costs = np.array([evaluate(float(f)) for f in grid])
@@ -108,9 +110,11 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     costs = np.array([tried[f].cost for f in candidates])
     best = float(candidates[np.argmin(costs)]) if bracketed else float(fallback)
     chosen = tried[best]
-    if config.homography_hypotheses and np.isfinite(chosen.cost):
-        chosen = polished_at(best, config)
+    if config.homography_hypotheses:
+        chosen = with_plane_hypotheses(chosen, points_r, points_s, intrinsics(best), intrinsics(best), config,
+                                       polish_iterations, seed)
     if not np.isfinite(chosen.cost):
         return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed,
-                           chosen.estimate.method, candidates, costs)
-    return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs)
+                           chosen.estimate.method, candidates, costs, chosen.hypothesis)
+    return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs,
+                       chosen.hypothesis)

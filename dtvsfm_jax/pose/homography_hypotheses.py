@@ -27,18 +27,15 @@ Conventions: ``T_0to1`` maps reference-camera points to source-camera points,
 from __future__ import annotations
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
+
+from dtvsfm_jax.pose.essential import normalise_pixels
 
 #: Fewest correspondences of a homography (four points in general position).
 HOMOGRAPHY_MINIMAL_POINTS = 4
 #: Translations shorter than this (of ``t / d``) are a rotation about the centre: no pose hypothesis.
 MIN_TRANSLATION = 1e-6
-
-
-def _normalised(K, pixels):
-    """``K^{-1} [p; 1]`` as ``(N, 2)`` float64."""
-    homogeneous = np.concatenate([pixels, np.ones_like(pixels[:, :1])], axis=1) @ np.linalg.inv(K).T
-    return homogeneous[:, :2] / homogeneous[:, 2:]
 
 
 def homography_pose_candidates(points_r, points_s, K_r, K_s, threshold_px: float, confidence: float,
@@ -59,14 +56,15 @@ def homography_pose_candidates(points_r, points_s, K_r, K_s, threshold_px: float
     points_r, points_s = np.asarray(points_r, np.float64), np.asarray(points_s, np.float64)
     if len(points_r) < HOMOGRAPHY_MINIMAL_POINTS:
         return []
-    x_r, x_s = _normalised(np.asarray(K_r, np.float64), points_r), _normalised(np.asarray(K_s, np.float64), points_s)
+    x_r, x_s = (np.asarray(normalise_pixels(jnp.asarray(K), jnp.asarray(points)), np.float64)[:, :2]
+                for K, points in ((K_r, points_r), (K_s, points_s)))
     focal_s = 0.5 * (K_s[0, 0] + K_s[1, 1])
     cv2.setRNGSeed(int(seed))
     H, inliers = cv2.findHomography(x_r, x_s, cv2.RANSAC, threshold_px / focal_s, maxIters=max_iterations,
                                     confidence=confidence)
     if H is None or inliers is None or int(inliers.sum()) < HOMOGRAPHY_MINIMAL_POINTS:
         return []
-    count, rotations, translations, normals = cv2.decomposeHomographyMat(H, np.eye(3))
+    _, rotations, translations, normals = cv2.decomposeHomographyMat(H, np.eye(3))
     inliers = inliers.ravel().astype(bool)
     visible = cv2.filterHomographyDecompByVisibleRefpoints(
         rotations, normals, x_r[inliers][:, None].astype(np.float32), x_s[inliers][:, None].astype(np.float32))

@@ -260,29 +260,42 @@ def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimator
                         seed: int = 0) -> PolishedEstimate:
     """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish.
 
-    With ``config.homography_hypotheses`` the poses of the dominant homography
-    (:func:`~dtvsfm_jax.pose.homography_hypotheses.homography_pose_candidates`, its RANSAC
-    seeded with ``seed``) are polished as well. One replaces the estimator's pose only where
-    it is another solution, its rotation more than :data:`DISTINCT_ROTATION_DEG` from the
-    estimator's polished one, and of lower MSAC cost (the lowest such wins). A plane
-    hypothesis that polishes into the estimator's neighbourhood is the same solution
-    refined from another start: the sample's cost then ranks two nearby poses by noise,
-    and the bundle adjustment refines either. Only a successful estimate is polished: where
-    the estimator fails, so does this.
+    With ``config.homography_hypotheses`` the dominant plane's poses then compete with the
+    polished pose (:func:`with_plane_hypotheses`, its RANSAC seeded with ``seed``). Only a
+    successful estimate is polished: where the estimator fails, so does this.
     """
     estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
     if not estimate.success:
         return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
     T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
                                             iterations)
-    essential = best = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
+    polished = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
     if not config.homography_hypotheses:
-        return best
+        return polished
+    return with_plane_hypotheses(polished, points_r, points_s, K_r, K_s, config, iterations, seed)
+
+
+def with_plane_hypotheses(polished: PolishedEstimate, points_r, points_s, K_r, K_s,
+                          config: EssentialEstimatorConfig, iterations: int, seed: int = 0) -> PolishedEstimate:
+    """``polished``, or a pose of the correspondences' dominant plane that replaces it.
+
+    The plane's poses
+    (:func:`~dtvsfm_jax.pose.homography_hypotheses.homography_pose_candidates`, its RANSAC
+    seeded with ``seed``) get ``iterations`` of the same polish. One replaces ``polished``
+    only where it is another solution, its rotation more than :data:`DISTINCT_ROTATION_DEG`
+    from ``polished``'s, and of lower MSAC cost (the lowest such wins). A plane hypothesis
+    that polishes into ``polished``'s neighbourhood is the same solution refined from
+    another start: the sample's cost then ranks two nearby poses by noise, and the bundle
+    adjustment refines either. A failed ``polished`` (infinite cost) is returned as it is.
+    """
+    if not np.isfinite(polished.cost):
+        return polished
+    best = polished
     for candidate in homography_pose_candidates(points_r, points_s, K_r, K_s, config.threshold_px, config.confidence,
                                                 config.max_iterations, seed):
         T, inliers, cost = polish_relative_pose(candidate, points_r, points_s, K_r, K_s, config.threshold_px,
                                                 iterations)
-        apart_deg = np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T[:3, :3] @ essential.T[:3, :3].T)))))
+        apart_deg = np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T[:3, :3] @ polished.T[:3, :3].T)))))
         if cost < best.cost and apart_deg > DISTINCT_ROTATION_DEG:
-            best = PolishedEstimate(estimate, T, inliers, cost, "homography")
+            best = PolishedEstimate(polished.estimate, T, inliers, cost, "homography")
     return best
