@@ -28,7 +28,7 @@ from dtvsfm_jax.flow.prewarp_refinement import (
     PrewarpRefinementConfig,
     apply_homography,
 )
-from dtvsfm_jax.flow.sparse_matching import sampson_distance
+from dtvsfm_jax.flow.sparse_matching import epipolar_lines, sampson_distance, sampson_distance_to_lines
 from dtvsfm_jax.geometry import pixel_grid
 
 SCANNET = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "scannet_sample"
@@ -75,6 +75,43 @@ def test_sampson_distance_matches_the_calibrated_one():
     points_s = rng.uniform([0, 0], [320, 240], size=(50, 2))
     expected = _ground_truth_sampson(K, K, T, points_r, points_s)
     np.testing.assert_allclose(sampson_distance(F, points_r, points_s), expected, rtol=1e-3, atol=1e-3)
+
+
+def test_float32_lines_give_the_float64_sampson_distance_to_a_thousandth_of_a_pixel():
+    # The dense confidence keeps its epipolar lines in float32; at 1280x960 the distances
+    # of near-epipolar and far-off matches must still be those of float64 arithmetic.
+    rng = np.random.default_rng(3)
+    K = np.array([[1000.0, 0.0, 640.0], [0.0, 1000.0, 480.0], [0.0, 0.0, 1.0]])
+    angle = 0.3
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    E = np.asarray(essential_from_pose(jnp.asarray(R), jnp.asarray([0.5, 0.1, -0.2])))
+    F = np.linalg.inv(K).T @ E @ np.linalg.inv(K)
+    F /= np.linalg.norm(F)
+    points_r = rng.uniform([0, 0], [1280, 960], size=(2000, 2))
+    lines = epipolar_lines(F, points_r)
+    # Targets on the epipolar line plus offsets of 0 to 50 px across it.
+    direction = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    foot = points_r - direction * (np.sum(lines[:, :2] * points_r, axis=1, keepdims=True) + lines[:, 2:]) / \
+        np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    points_s = (foot + direction * rng.uniform(0.0, 50.0, size=(2000, 1))).astype(np.float32)
+    exact = sampson_distance_to_lines(F, lines, points_s)
+    single = sampson_distance_to_lines(F, lines.astype(np.float32), points_s)
+    assert exact.dtype == np.float64 and single.dtype == np.float32
+    np.testing.assert_allclose(single, exact, rtol=1e-4, atol=1e-3)
+
+
+def test_apply_homography_matches_the_float64_formula_and_sends_the_horizon_far_away():
+    grid = np.asarray(pixel_grid(48, 64)).reshape(-1, 2)
+    rng = np.random.default_rng(4)
+    H = np.eye(3) + rng.normal(size=(3, 3)) * [[0.1, 0.1, 5.0], [0.1, 0.1, 5.0], [1e-3, 1e-3, 0.1]]
+    homogeneous = grid.astype(np.float64) @ H[:, :2].T + H[:, 2]
+    np.testing.assert_allclose(apply_homography(H, grid), homogeneous[:, :2] / homogeneous[:, 2:], rtol=1e-6)
+    # Row y = 24 goes to infinity: its points must land far outside the image, not at 0.
+    horizon = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0 / 24.0, 1.0]])
+    mapped = apply_homography(horizon, grid)
+    on_horizon = grid[:, 1] == 24.0
+    assert on_horizon.sum() == 64
+    assert np.all(np.isfinite(mapped)) and np.all(np.abs(mapped[on_horizon]).max(axis=1) > 1e9)
 
 
 def test_sequential_homographies_recover_a_planar_motion():

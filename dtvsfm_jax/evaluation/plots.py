@@ -7,7 +7,9 @@ by ``1/N`` at each sorted error ``e_i``, one curve per method, with the AUC thre
 integrates the polyline through the same points ``(e_i, i/N)``. Failed pairs (180
 degrees) keep the curve below 1. The figure is
 rendered by the Agg canvas directly, so no interactive backend or global pyplot state is
-involved.
+involved. matplotlib is imported when a curve is drawn, not with this module: the
+command line imports every sub-command, and matplotlib's import alone is about a second
+of every ``dtvsfm`` start-up.
 """
 
 from __future__ import annotations
@@ -16,8 +18,6 @@ from pathlib import Path
 from typing import Mapping
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.metrics.pose import DEFAULT_THRESHOLDS_DEG
@@ -47,6 +47,9 @@ def plot_cumulative_pose_error(errors_by_method: Mapping[str, np.ndarray], path,
         raise InputError(f"the pose-error plot is written as .png, got {path}")
     if not errors_by_method:
         raise InputError("no pose errors to plot")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     figure = Figure(figsize=FIGURE_SIZE)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()

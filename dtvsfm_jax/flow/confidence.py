@@ -64,7 +64,8 @@ class ConfidenceScorer:
     What does not depend on the flow is computed once, on construction: the float
     images, the window statistics of ``a`` (for NCC and the texture factor) and, with a
     fundamental matrix ``F_ab``, the epipolar line ``l(p) = F_ab (p, 1)`` of every pixel
-    ``p`` of ``a``. :meth:`factors` then scores any number of candidate flows; the
+    ``p`` of ``a`` (computed in float64, kept in float32, so the Sampson distances of the
+    candidates are float32 arithmetic). :meth:`factors` then scores any number of candidate flows; the
     prewarp refinement scores dozens per image pair.
     """
 
@@ -78,13 +79,15 @@ class ConfidenceScorer:
         self.texture = np.clip(np.sqrt(self.statistics_a[1]) / config.texture_std, 0.0, 1.0).astype(np.float32)
         self.grid = photometric.pixel_grid(self.height, self.width)
         self.fundamental = fundamental_ab
-        self.lines = None if fundamental_ab is None else epipolar_lines(fundamental_ab, self.grid)
+        self.lines = None if fundamental_ab is None else epipolar_lines(fundamental_ab, self.grid).astype(np.float32)
 
     def factors(self, flow_ab: np.ndarray, flow_ba: np.ndarray) -> ConfidenceFactors:
         """The factors of ``flow_ab`` (``(H, W, 2)``), with ``flow_ba`` the flow back; epipolar is 1 without ``F``."""
         config = self.config
         finite = np.isfinite(flow_ab[..., 0]) & np.isfinite(flow_ab[..., 1])
-        flow_ab = np.where(finite[..., None], flow_ab, 0.0).astype(np.float32)
+        flow_ab = flow_ab.astype(np.float32, copy=False)
+        if not finite.all():
+            flow_ab = np.where(finite[..., None], flow_ab, np.float32(0.0))
         target = self.grid + flow_ab
         ncc = photometric.normalised_cross_correlation(self.a, photometric.sample(self.b, target), config.ncc_window,
                                                        self.statistics_a)

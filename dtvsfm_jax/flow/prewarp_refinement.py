@@ -51,11 +51,23 @@ class PrewarpRefinementConfig:
 
 
 def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``H`` applied to pixel positions ``(..., 2)`` (float32 out)."""
-    homogeneous = photometric.homogeneous_transform(H, points)
-    w = homogeneous[..., 2:]
-    w = np.where(np.abs(w) < MIN_HOMOGENEOUS_W, MIN_HOMOGENEOUS_W, w)
-    return (homogeneous[..., :2] / w).astype(np.float32)
+    """``H`` applied to pixel positions ``(..., 2)`` (float32 out).
+
+    OpenCV's ``perspectiveTransform`` does the arithmetic in float64, several times faster
+    than numpy. It writes 0 where ``|w| <= FLT_EPSILON`` (points near the line that ``H``
+    sends to infinity); those few points are recomputed here with ``|w|`` floored at
+    :data:`MIN_HOMOGENEOUS_W`, so that they land far outside the image.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    mapped = cv2.perspectiveTransform(points.reshape(-1, 1, 2), np.asarray(H, np.float64)).reshape(points.shape)
+    w = H[2, 0] * points[..., 0].astype(np.float64) + H[2, 1] * points[..., 1] + H[2, 2]
+    near_infinity = np.abs(w) <= np.finfo(np.float32).eps
+    if near_infinity.any():
+        homogeneous = photometric.homogeneous_transform(H, points[near_infinity])
+        w = homogeneous[..., 2:]
+        w = np.where(np.abs(w) < MIN_HOMOGENEOUS_W, MIN_HOMOGENEOUS_W, w)
+        mapped[near_infinity] = homogeneous[..., :2] / w
+    return mapped
 
 
 def usable_homographies(hypotheses: list[np.ndarray]) -> list[np.ndarray]:
