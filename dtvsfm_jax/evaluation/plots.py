@@ -8,8 +8,8 @@ integrates the polyline through the same points ``(e_i, i/N)``. Failed pairs (18
 degrees) keep the curve below 1. The figure is
 rendered by the Agg canvas directly, so no interactive backend or global pyplot state is
 involved. matplotlib is imported when a curve is drawn, not with this module: the
-command line imports every sub-command, and matplotlib's import alone is about a second
-of every ``dtvsfm`` start-up.
+command line imports every sub-command, and matplotlib's import is a fifth of every
+``dtvsfm`` start-up (``dtvsfm --help``: 1.6 s with it, 1.3 s without, on a 2-core CPU).
 """
 
 from __future__ import annotations
