@@ -46,8 +46,10 @@ def test_eval_pairs_writes_the_issue_keys_and_prints_the_table(evaluated):
     assert evaluated["status"] == 0
     summary = evaluated["summary"]
     assert set(summary) == {"auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20", "n_pairs", "n_failed",
-                            "per_pair", "depth", "command", "config"}
+                            "n_ambiguous", "per_pair", "depth", "command", "config"}
     assert summary["n_pairs"] == 3 and summary["n_failed"] == 1
+    # The synthetic pairs are scenes in depth: their poses have no close rival; the failed pair has no flag.
+    assert [p["pose_ambiguous"] for p in summary["per_pair"]] == [False, False, None] and summary["n_ambiguous"] == 0
     assert summary["config"]["refinement"]["iterations"] == 0 and summary["command"].startswith("dtvsfm")
     assert [(p["name0"], p["name1"]) for p in summary["per_pair"]] == [(r.name0, r.name1) for r in evaluated["records"]]
     table = evaluated["stdout"]

@@ -31,6 +31,7 @@ class Estimate:
     depth_s: np.ndarray | None = None
     failed: bool = False
     failure_reason: str | None = None
+    flags: dict | None = None
 
 
 def pose(rotvec, t):
@@ -87,8 +88,20 @@ def test_failed_pairs_count_at_180_degrees_in_auc_and_map():
     assert evaluation.n_failed == 1 and evaluation.depth.n_pairs == 1 and evaluation.depth.n_skipped == 1
     summary = evaluation.to_json()
     assert set(summary) == {"auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20", "n_pairs", "n_failed",
-                            "per_pair", "depth"}
+                            "n_ambiguous", "per_pair", "depth"}
     assert summary["per_pair"][1]["failure_reason"] == "RANSAC failed" and summary["per_pair"][1]["depth"] is None
+
+
+def test_ambiguous_poses_are_counted_among_the_successes_only():
+    sample = PairSample("a", "b", None, None, np.eye(3), np.eye(3), pose([0.0, 0.1, 0.0], [1.0, 0.0, 0.0]))
+    T = pose([0.0, 0.1, 0.0], [1.0, 0.0, 0.0])
+    outcomes = [score_pair(sample, TimedEstimate(Estimate(T, flags=flags, failed=failed), 1.0))
+                for flags, failed in (({"pose_ambiguous": True}, False), ({"pose_ambiguous": False}, False),
+                                      ({"pose_ambiguous": True}, True), (None, False))]
+    assert [o.pose_ambiguous for o in outcomes] == [True, False, True, None]
+    summary = summarise_pairs(outcomes).to_json()
+    assert summary["n_ambiguous"] == 1 and summary["n_failed"] == 1
+    assert [entry["pose_ambiguous"] for entry in summary["per_pair"]] == [True, False, True, None]
 
 
 def test_demon_scoring_divides_the_ground_truth_by_the_baseline():

@@ -3,11 +3,14 @@
 import cv2
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.homography_hypotheses import homography_pose_candidates
-from dtvsfm_jax.pose.host_estimator import estimate_and_polish
+from dtvsfm_jax.pipeline.config import HostRansacConfig
+from dtvsfm_jax.pipeline.initial_pose import pose_ambiguity_flags
+from dtvsfm_jax.pose.host_estimator import DISTINCT_ROTATION_DEG, estimate_and_polish, rotation_apart_deg
 from solvers.lie import se3_exp
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -92,3 +95,58 @@ def test_without_a_dominant_plane_the_essential_pose_is_kept():
     np.testing.assert_array_equal(with_plane.T, plain.T)
     error = pose_error(with_plane.T, T, sign_ambiguous=False)
     assert float(error.rotation) < 0.2 and float(error.translation) < 1.0
+
+
+def test_a_scene_that_is_one_plane_has_two_poses_of_equal_cost_and_is_flagged_ambiguous():
+    """Every point on the plane: both readings of its homography explain every noise-free
+    correspondence exactly. With 0.3 px of noise their Sampson costs differ (each measures the
+    noise across its own epipolar lines; here by 2 to 18%), but stay within the default
+    ambiguity ratio of each other, and the rival lies well apart (15 deg)."""
+    ransac = HostRansacConfig()
+    for seed in range(3):
+        pixels_r, pixels_s, T = planar_scene(seed, n_off=0)
+        cv2.setRNGSeed(seed)
+        polished = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10, seed)
+        assert 1.0 <= polished.rival_cost_ratio < 1.2, seed
+        assert polished.rival_rotation_deg > 2.0 * DISTINCT_ROTATION_DEG, seed
+        flags = pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)
+        assert flags["pose_ambiguous"] is True and flags["pose_rival_cost_ratio"] == polished.rival_cost_ratio
+
+
+def test_points_off_the_plane_or_a_scene_in_depth_leave_no_close_rival():
+    """15 points off the plane break the tie between its two readings (each costs the wrong one
+    up to the truncation tau^2 = 1 px^2): the rival, where one polishes to a distinct pose, costs
+    more than the ambiguity ratio. A scene in depth fits its plane's distinct reading far worse."""
+    ransac = HostRansacConfig()
+    for seed in range(3):
+        pixels_r, pixels_s, T = planar_scene(seed)
+        cv2.setRNGSeed(seed)
+        polished = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10, seed)
+        assert float(pose_error(polished.T, T, sign_ambiguous=False).rotation) < 0.2, seed
+        assert polished.rival_cost_ratio > ransac.estimator.ambiguous_cost_ratio, seed
+        assert pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)[
+            "pose_ambiguous"] is False
+    rng = np.random.default_rng(5)
+    points = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(2, 8, 300)]
+    T = true_pose()
+    pixels_r = project(points) + rng.normal(0, 0.3, (300, 2))
+    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (300, 2))
+    cv2.setRNGSeed(0)
+    polished = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10)
+    assert polished.rival_cost_ratio > 5.0 and polished.rival_rotation_deg > DISTINCT_ROTATION_DEG
+    assert pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)["pose_ambiguous"] is False
+    assert pose_ambiguity_flags(float("inf"), float("nan"), ransac) == {
+        "pose_ambiguous": False, "pose_rival_cost_ratio": None, "pose_rival_rotation_deg": None}
+
+
+def test_without_the_plane_hypotheses_ambiguity_is_unknown():
+    off = HostRansacConfig(estimator=EssentialEstimatorConfig(homography_hypotheses=False))
+    assert pose_ambiguity_flags(float("inf"), float("nan"), off)["pose_ambiguous"] is None
+
+
+def test_rotation_apart_is_the_angle_of_the_relative_rotation():
+    a = np.asarray(se3_exp(jnp.asarray([0.0, 0.0, 0.0, 0.1, 0.2, -0.3])), np.float64)
+    b = np.asarray(se3_exp(jnp.asarray([0.0, 0.0, 0.0, 0.1, 0.2, -0.3])), np.float64) @ \
+        np.asarray(se3_exp(jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0, np.radians(30.0)])), np.float64)
+    assert rotation_apart_deg(a, b) == pytest.approx(30.0, abs=1e-3)
+    assert rotation_apart_deg(a, a) == pytest.approx(0.0, abs=1e-3)

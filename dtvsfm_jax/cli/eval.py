@@ -101,6 +101,9 @@ def format_pairs_table(evaluation: PairsEvaluation, name: str = METHOD_NAME) -> 
     widths = [max(len(h), len(r)) for h, r in zip(header, row)]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths)), "  ".join(r.rjust(w) for r, w in zip(row, widths)),
              _time_line(evaluation.times_ms)]
+    if evaluation.n_ambiguous:
+        lines.append(f"ambiguous poses (another solution fits nearly as well; counted as successes above): "
+                     f"{evaluation.n_ambiguous}/{evaluation.n_pairs}")
     if evaluation.depth is not None:
         d = evaluation.depth
         lines.append(f"depth (reference view, median-scaled, {d.n_pairs} pairs, {d.n_skipped} without depth): "

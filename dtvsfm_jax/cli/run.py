@@ -53,6 +53,11 @@ def run_pair(args, image_r, image_s, K_r, K_s, notes: list[str], extra_json=None
     if result.failed:
         print(f"dtvsfm: failed: {result.failure_reason}", file=sys.stderr)
         return 1
+    if result.flags.get("pose_ambiguous"):
+        print(f"dtvsfm: warning: ambiguous pose: another solution, "
+              f"{result.flags['pose_rival_rotation_deg']:.1f} deg of rotation away, fits the correspondences at "
+              f"{result.flags['pose_rival_cost_ratio']:.3f} times this pose's MSAC cost "
+              "(pose.json flags: pose_ambiguous)", file=sys.stderr)
     np.set_printoptions(precision=5, suppress=True)
     print(f"T_0to1 (||t|| = 1):\n{result.T_0to1}")
     if result.calibration != "known":

@@ -18,14 +18,15 @@ two-view depth is known only up to the scale of ``t``), averaged over the pairs
 (:mod:`.depth_summary`). An estimator without dense depth gives no depth summary.
 
 :meth:`PairsEvaluation.to_json` has exactly the keys ``auc@5``, ``auc@10``, ``auc@20``,
-``map@5``, ``map@10``, ``map@20``, ``n_pairs``, ``n_failed``, ``per_pair`` and, with ground-truth
+``map@5``, ``map@10``, ``map@20``, ``n_pairs``, ``n_failed``, ``n_ambiguous`` (pairs that
+succeeded with the pipeline's flag ``pose_ambiguous``), ``per_pair`` and, with ground-truth
 depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estimated
 ``T_0to1`` (4x4), ``rotation_error_deg``, ``translation_error_deg``, ``pose_error_deg``,
 ``time_ms``, ``failed``, ``failure_reason``, the estimator's predicted ``rotation_std_deg`` and
 ``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`), the focal lengths of
 the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
-calibration is unknown), null where the estimator gives none, and, with ground-truth
-depth, ``depth``.
+calibration is unknown), ``pose_ambiguous`` (the estimate's flag of that name), null where
+the estimator gives none, and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -65,6 +66,7 @@ class PairOutcome:
     translation_direction_std_deg: float | None = None
     focal_r: float | None = None
     focal_s: float | None = None
+    pose_ambiguous: bool | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
@@ -72,7 +74,7 @@ class PairOutcome:
                  "pose_error_deg": self.pose_error, "time_ms": self.time_ms, "failed": self.failed,
                  "failure_reason": self.failure_reason, "rotation_std_deg": self.rotation_std_deg,
                  "translation_direction_std_deg": self.translation_direction_std_deg, "focal_r": self.focal_r,
-                 "focal_s": self.focal_s}
+                 "focal_s": self.focal_s, "pose_ambiguous": self.pose_ambiguous}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -97,6 +99,11 @@ class PairsEvaluation:
         return sum(outcome.failed for outcome in self.pairs)
 
     @property
+    def n_ambiguous(self) -> int:
+        """Pairs that succeeded with the flag ``pose_ambiguous``."""
+        return sum(bool(outcome.pose_ambiguous) and not outcome.failed for outcome in self.pairs)
+
+    @property
     def pose_errors(self) -> np.ndarray:
         return np.array([outcome.pose_error for outcome in self.pairs])
 
@@ -110,7 +117,7 @@ class PairsEvaluation:
             summary[f"auc@{tau:g}"] = float(auc)
         for tau, value in zip(self.thresholds, self.map):
             summary[f"map@{tau:g}"] = float(value)
-        summary.update(n_pairs=self.n_pairs, n_failed=self.n_failed,
+        summary.update(n_pairs=self.n_pairs, n_failed=self.n_failed, n_ambiguous=self.n_ambiguous,
                        per_pair=[outcome.to_json() for outcome in self.pairs])
         if self.depth is not None:
             summary["depth"] = self.depth.to_json()
@@ -137,7 +144,8 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        time_ms=timed.time_ms, failed=bool(estimate.failed), failure_reason=estimate.failure_reason,
                        depth=depth, rotation_std_deg=getattr(estimate, "rotation_std_deg", None),
                        translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None),
-                       focal_r=_focal(getattr(estimate, "K_r", None)), focal_s=_focal(getattr(estimate, "K_s", None)))
+                       focal_r=_focal(getattr(estimate, "K_r", None)), focal_s=_focal(getattr(estimate, "K_s", None)),
+                       pose_ambiguous=(getattr(estimate, "flags", None) or {}).get("pose_ambiguous"))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],

@@ -11,7 +11,9 @@ succeeded, the sample's size, the inlier count, the inlier flags of the sparse m
   (:mod:`dtvsfm_jax.pose.host_estimator`), then :func:`dtvsfm_jax.pose.polish.polish_relative_pose`;
   the poses of the sample's dominant homography compete with the estimator's after their
   own polish (:mod:`dtvsfm_jax.pose.homography_hypotheses`; the flag ``pose_hypothesis``
-  says which won). The sample is drawn with ``numpy.random.default_rng(config.seed)``.
+  says which won, and ``pose_ambiguous`` whether a distinct one fits the sample nearly
+  as well, :func:`pose_ambiguity_flags`). The sample is drawn with
+  ``numpy.random.default_rng(config.seed)``.
 * :func:`jax_initial_pose`: pure JAX with static shapes; the RANSAC of
   :mod:`dtvsfm_jax.pose.ransac`, whose last stage is the same polish. The sample is drawn
   with a JAX key.
@@ -160,6 +162,22 @@ class HostInitialPose(NamedTuple):
     failure_reason: str | None
 
 
+def pose_ambiguity_flags(rival_cost_ratio: float, rival_rotation_deg: float, ransac: HostRansacConfig) -> dict:
+    """The flags of :attr:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate.rival_cost_ratio` (None where unknown).
+
+    ``pose_ambiguous``: whether a distinct solution costs less than
+    ``ambiguous_cost_ratio`` times the initial pose's (None without the plane hypotheses,
+    which supply the rivals); ``pose_rival_cost_ratio`` and ``pose_rival_rotation_deg``:
+    that solution's cost over the pose's and its rotation from it (None without a rival).
+    """
+    estimator = ransac.estimator
+    has_rival = bool(np.isfinite(rival_cost_ratio))
+    return {"pose_ambiguous": bool(rival_cost_ratio < estimator.ambiguous_cost_ratio)
+            if estimator.homography_hypotheses else None,
+            "pose_rival_cost_ratio": float(rival_cost_ratio) if has_rival else None,
+            "pose_rival_rotation_deg": float(rival_rotation_deg) if has_rival else None}
+
+
 def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r: np.ndarray | None,
                       K_s: np.ndarray | None, config: PipelineConfig) -> HostInitialPose:
     """The host backend's initial pose (module docstring); ``config.ransac`` a :class:`HostRansacConfig`.
@@ -199,6 +217,7 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
         estimate = polished.estimate
         T, inliers, success, message = polished.T, polished.inliers, estimate.success, estimate.message
         method, fallback, hypothesis = estimate.method, bool(estimate.fallback_used), polished.hypothesis
+        rival = polished.rival_cost_ratio, polished.rival_rotation_deg
     else:
         # the fundamental matrix's RANSAC gives Bougnoux's candidates; the search picks the focal length
         fundamental = estimate_fundamental_opencv(points_r, points_s, ransac.estimator, seed=config.seed)
@@ -210,12 +229,12 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
         start = starting_intrinsics(K_r, K_s, (width, height), config,
                                     search.focal if search.success and search.bracketed else None)
         T, inliers, success, method, fallback = search.T_0to1, search.inlier_mask, search.success, search.method, False
-        hypothesis = search.hypothesis
+        hypothesis, rival = search.hypothesis, (search.rival_cost_ratio, search.rival_rotation_deg)
         message = "" if success else "no essential matrix at any searched focal length"
         flags.update(bougnoux_focals=[f for f in bougnoux if np.isfinite(f)],
                      fundamental_inliers=int(fundamental.inlier_mask.sum()))
     flags.update(ransac_method=method, ransac_fallback=fallback, ransac_message=message,
-                 num_inliers=int(inliers.sum()), pose_hypothesis=hypothesis)
+                 num_inliers=int(inliers.sum()), pose_hypothesis=hypothesis, **pose_ambiguity_flags(*rival, ransac))
     if not success:
         return result(np.eye(4), False, 0, f"RANSAC failed: {message}", start)
     sparse_inliers[:used_sparse] = inliers[count - used_sparse:]

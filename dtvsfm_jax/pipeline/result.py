@@ -58,7 +58,11 @@ class TwoViewResult:
       flags: what happened on the way: ``ransac_method``, ``ransac_fallback`` (the USAC
         fallback after an OpenCV ``solvePoly`` assertion), ``pose_hypothesis`` (host
         backend: "essential" or "homography", which polished hypothesis gave the initial
-        pose), ``wba_status`` (the solver's
+        pose), ``pose_ambiguous``, ``pose_rival_cost_ratio``, ``pose_rival_rotation_deg``
+        (host backend: whether another solution, more than 5 deg away, fits the RANSAC
+        sample within 25% of the initial pose's MSAC cost, that cost ratio and its
+        rotation from the pose; :func:`~dtvsfm_jax.pipeline.initial_pose.pose_ambiguity_flags`),
+        ``wba_status`` (the solver's
         status name), ``parallax_ok``, ``num_correspondences``, ``num_inliers``,
         ``depth_source``.
       failed: True when no pose could be estimated; ``failure_reason`` says why, and the

@@ -37,6 +37,11 @@ class EssentialEstimatorConfig:
     of lower MSAC cost replace the estimator's
     (:mod:`dtvsfm_jax.pose.homography_hypotheses`: on a scene dominated by one plane both
     readings of its homography explain the plane, and RANSAC can keep the wrong one).
+    ``ambiguous_cost_ratio``: with the plane hypotheses, the returned pose is reported
+    ambiguous where another solution (a polished pose whose rotation lies more than
+    :data:`~dtvsfm_jax.pose.host_estimator.DISTINCT_ROTATION_DEG` from it) reaches an MSAC
+    cost below this many times its own: the correspondences then do not tell two poses
+    apart (:attr:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate.rival_cost_ratio`).
     """
 
     method: str = "ransac"
@@ -46,6 +51,7 @@ class EssentialEstimatorConfig:
     max_iterations: int = 1000
     min_points: int = MINIMAL_POINTS
     homography_hypotheses: bool = True
+    ambiguous_cost_ratio: float = 1.25
 
     def __post_init__(self):
         if self.method not in ESTIMATOR_METHODS:
@@ -53,6 +59,8 @@ class EssentialEstimatorConfig:
         if self.fallback_method is not None and self.fallback_method not in OPENCV_METHOD_NAMES:
             raise InputError(f"unknown fallback method {self.fallback_method!r}; "
                              f"choose from {OPENCV_METHOD_NAMES} or None")
+        if not self.ambiguous_cost_ratio >= 1.0:
+            raise InputError(f"ambiguous_cost_ratio must be at least 1, got {self.ambiguous_cost_ratio}")
         if not self.threshold_px > 0:
             raise InputError(f"threshold_px must be positive, got {self.threshold_px}")
         if not 0.0 < self.confidence < 1.0:

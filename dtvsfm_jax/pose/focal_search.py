@@ -54,8 +54,10 @@ class FocalSearch:
     ``success`` False where no candidate gave a pose (``T`` the identity, ``focal`` NaN);
     ``bracketed`` False where the least cost lay at an end of the grid and the fallback
     was returned; ``candidates`` and ``costs`` the searched focal lengths (pixels) and
-    their MSAC costs (``inf`` where the RANSAC failed); ``hypothesis`` the chosen pose's
-    :attr:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate.hypothesis`.
+    their MSAC costs (``inf`` where the RANSAC failed); ``hypothesis``, ``rival_cost_ratio``
+    and ``rival_rotation_deg`` the chosen pose's, as
+    :class:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate` has them (at the chosen focal
+    length).
     """
 
     focal: float
@@ -67,6 +69,8 @@ class FocalSearch:
     candidates: np.ndarray
     costs: np.ndarray
     hypothesis: str = "essential"
+    rival_cost_ratio: float = float("inf")
+    rival_rotation_deg: float = float("nan")
 
 
 def search_focal(points_r, points_s, principal, image_size: tuple[int, int], config: EssentialEstimatorConfig,
@@ -117,4 +121,4 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
         return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed,
                            chosen.estimate.method, candidates, costs, chosen.hypothesis)
     return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs,
-                       chosen.hypothesis)
+                       chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)

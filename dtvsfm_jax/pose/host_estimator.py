@@ -247,6 +247,14 @@ class PolishedEstimate(NamedTuple):
     tau^2)`` (px^2) of ``T``, ``inf`` where the estimator failed; ``hypothesis`` where ``T``
     came from: "essential" (the estimator's pose) or "homography" (a distinct pose of the
     dominant plane, :mod:`dtvsfm_jax.pose.homography_hypotheses`, of lower cost).
+
+    ``rival_cost_ratio`` and ``rival_rotation_deg``: among the other polished solutions
+    (the estimator's pose and the plane's, where :func:`with_plane_hypotheses` ran), those
+    whose rotation lies more than :data:`DISTINCT_ROTATION_DEG` from ``T``, the lowest MSAC
+    cost over ``cost`` and that solution's rotation from ``T`` (degrees); ``inf`` and
+    ``nan`` where there is no such solution or none was tried. A ratio near 1 means the
+    correspondences fit two different poses equally well (the pipeline's flag
+    ``pose_ambiguous``, :func:`dtvsfm_jax.pipeline.initial_pose.pose_ambiguity_flags`).
     """
 
     estimate: RelativePoseEstimate
@@ -254,6 +262,13 @@ class PolishedEstimate(NamedTuple):
     inliers: np.ndarray
     cost: float
     hypothesis: str = "essential"
+    rival_cost_ratio: float = float("inf")
+    rival_rotation_deg: float = float("nan")
+
+
+def rotation_apart_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between the rotations of two ``(4, 4)`` poses."""
+    return float(np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T_a[:3, :3] @ T_b[:3, :3].T))))))
 
 
 def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig, iterations: int,
@@ -286,16 +301,25 @@ def with_plane_hypotheses(polished: PolishedEstimate, points_r, points_s, K_r, K
     from ``polished``'s, and of lower MSAC cost (the lowest such wins). A plane hypothesis
     that polishes into ``polished``'s neighbourhood is the same solution refined from
     another start: the sample's cost then ranks two nearby poses by noise, and the bundle
-    adjustment refines either. A failed ``polished`` (infinite cost) is returned as it is.
+    adjustment refines either. The solutions distinct from the returned one give its
+    :attr:`PolishedEstimate.rival_cost_ratio`. A failed ``polished`` (infinite cost) is
+    returned as it is.
     """
     if not np.isfinite(polished.cost):
         return polished
-    best = polished
+    solutions = [polished]
     for candidate in homography_pose_candidates(points_r, points_s, K_r, K_s, config.threshold_px, config.confidence,
                                                 config.max_iterations, seed):
         T, inliers, cost = polish_relative_pose(candidate, points_r, points_s, K_r, K_s, config.threshold_px,
                                                 iterations)
-        apart_deg = np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T[:3, :3] @ polished.T[:3, :3].T)))))
-        if cost < best.cost and apart_deg > DISTINCT_ROTATION_DEG:
-            best = PolishedEstimate(polished.estimate, T, inliers, cost, "homography")
-    return best
+        solutions.append(PolishedEstimate(polished.estimate, T, inliers, cost, "homography"))
+    best = polished
+    for solution in solutions[1:]:
+        if solution.cost < best.cost and rotation_apart_deg(solution.T, polished.T) > DISTINCT_ROTATION_DEG:
+            best = solution
+    rivals = [(solution.cost, apart) for solution in solutions
+              if (apart := rotation_apart_deg(solution.T, best.T)) > DISTINCT_ROTATION_DEG]
+    if not rivals:
+        return best
+    cost, apart = min(rivals)
+    return best._replace(rival_cost_ratio=cost / max(best.cost, np.finfo(np.float64).tiny), rival_rotation_deg=apart)
