@@ -40,6 +40,16 @@ def planar_scene(seed, n_plane=300, n_off=15, noise_px=0.3):
     return pixels_r, pixels_s, T
 
 
+def scene_in_depth(seed=5, n=300, noise_px=0.3):
+    """Points at depths 2 to 8 (no dominant plane), Gaussian pixel noise."""
+    rng = np.random.default_rng(seed)
+    points = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(2, 8, n)]
+    T = true_pose()
+    pixels_r = project(points) + rng.normal(0, noise_px, (n, 2))
+    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, noise_px, (n, 2))
+    return pixels_r, pixels_s, T
+
+
 def test_one_candidate_of_a_noise_free_plane_is_the_true_pose():
     pixels_r, pixels_s, T = planar_scene(0, n_off=0, noise_px=0.0)
     candidates = homography_pose_candidates(pixels_r, pixels_s, K, K, 1.0, 0.99, 1000, seed=0)
@@ -82,11 +92,7 @@ def test_without_a_dominant_plane_the_essential_pose_is_kept():
     """Points at depths 2 to 8: the homography fits few of them. Its hypothesis polishes into the
     essential pose's neighbourhood (with a lower cost by a hair, here) and is the same solution,
     so the estimator's polished pose is returned unchanged."""
-    rng = np.random.default_rng(5)
-    points = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(2, 8, 300)]
-    T = true_pose()
-    pixels_r = project(points) + rng.normal(0, 0.3, (300, 2))
-    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (300, 2))
+    pixels_r, pixels_s, T = scene_in_depth()
     cv2.setRNGSeed(0)
     plain = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(homography_hypotheses=False), 10)
     cv2.setRNGSeed(0)
@@ -126,11 +132,7 @@ def test_points_off_the_plane_or_a_scene_in_depth_leave_no_close_rival():
         assert polished.rival_cost_ratio > ransac.estimator.ambiguous_cost_ratio, seed
         assert pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)[
             "pose_ambiguous"] is False
-    rng = np.random.default_rng(5)
-    points = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(2, 8, 300)]
-    T = true_pose()
-    pixels_r = project(points) + rng.normal(0, 0.3, (300, 2))
-    pixels_s = project(points @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (300, 2))
+    pixels_r, pixels_s, T = scene_in_depth()
     cv2.setRNGSeed(0)
     polished = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10)
     assert polished.rival_cost_ratio > 5.0 and polished.rival_rotation_deg > DISTINCT_ROTATION_DEG
