@@ -136,7 +136,8 @@ def test_points_off_the_plane_or_a_scene_in_depth_leave_no_close_rival():
     cv2.setRNGSeed(0)
     polished = estimate_and_polish(pixels_r, pixels_s, K, K, EssentialEstimatorConfig(), 10)
     assert polished.rival_cost_ratio > 5.0 and polished.rival_rotation_deg > DISTINCT_ROTATION_DEG
-    assert pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)["pose_ambiguous"] is False
+    flags = pose_ambiguity_flags(polished.rival_cost_ratio, polished.rival_rotation_deg, ransac)
+    assert flags["pose_ambiguous"] is False
     assert pose_ambiguity_flags(float("inf"), float("nan"), ransac) == {
         "pose_ambiguous": False, "pose_rival_cost_ratio": None, "pose_rival_rotation_deg": None}
 

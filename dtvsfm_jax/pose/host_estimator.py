@@ -48,15 +48,14 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import cv2
-import jax.numpy as jnp
 import numpy as np
 
 from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.metrics.pose import rotation_angle_error
 from dtvsfm_jax.pose.estimator_config import MINIMAL_POINTS, OPENCV_METHOD_NAMES, EssentialEstimatorConfig
 from dtvsfm_jax.pose.homography_hypotheses import homography_pose_candidates
 from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.validation import check_intrinsics
-from solvers.lie import so3_log
 
 #: OpenCV's robust estimators by the configuration's names.
 OPENCV_METHODS = dict(zip(OPENCV_METHOD_NAMES, (cv2.RANSAC, cv2.LMEDS, cv2.USAC_DEFAULT, cv2.USAC_ACCURATE, cv2.USAC_FAST,
@@ -267,8 +266,8 @@ class PolishedEstimate(NamedTuple):
 
 
 def rotation_apart_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """The angle (degrees) of the rotation between the rotations of two ``(4, 4)`` poses."""
-    return float(np.degrees(float(jnp.linalg.norm(so3_log(jnp.asarray(T_a[:3, :3] @ T_b[:3, :3].T))))))
+    """The angle (degrees) of the rotation between the rotations of two ``(4, 4)`` poses (numpy, on the host)."""
+    return float(rotation_angle_error(T_a[:3, :3], T_b[:3, :3]))
 
 
 def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimatorConfig, iterations: int,
