@@ -25,8 +25,8 @@ depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estima
 ``time_ms``, ``failed``, ``failure_reason``, the estimator's predicted ``rotation_std_deg`` and
 ``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`), the focal lengths of
 the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
-calibration is unknown), ``pose_ambiguous`` (the estimate's flag of that name), null where
-the estimator gives none, and, with ground-truth depth, ``depth``.
+calibration is unknown), ``pose_ambiguous`` and ``pose_rival_cost_ratio`` (the estimate's
+flags of those names), null where the estimator gives none, and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -67,6 +67,7 @@ class PairOutcome:
     focal_r: float | None = None
     focal_s: float | None = None
     pose_ambiguous: bool | None = None
+    pose_rival_cost_ratio: float | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
@@ -74,7 +75,8 @@ class PairOutcome:
                  "pose_error_deg": self.pose_error, "time_ms": self.time_ms, "failed": self.failed,
                  "failure_reason": self.failure_reason, "rotation_std_deg": self.rotation_std_deg,
                  "translation_direction_std_deg": self.translation_direction_std_deg, "focal_r": self.focal_r,
-                 "focal_s": self.focal_s, "pose_ambiguous": self.pose_ambiguous}
+                 "focal_s": self.focal_s, "pose_ambiguous": self.pose_ambiguous,
+                 "pose_rival_cost_ratio": self.pose_rival_cost_ratio}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -136,6 +138,7 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
     else:
         errors = pose_error(estimate.T_0to1, sample.T_0to1)
         rotation, translation, pose = float(errors.rotation), float(errors.translation), float(errors.pose)
+    flags = getattr(estimate, "flags", None) or {}
     depth = None
     if sample.depth_r is not None and estimate.depth_r is not None:
         depth = median_scaled_depth_errors(estimate.depth_r, sample.depth_r)
@@ -145,7 +148,8 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        depth=depth, rotation_std_deg=getattr(estimate, "rotation_std_deg", None),
                        translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None),
                        focal_r=_focal(getattr(estimate, "K_r", None)), focal_s=_focal(getattr(estimate, "K_s", None)),
-                       pose_ambiguous=(getattr(estimate, "flags", None) or {}).get("pose_ambiguous"))
+                       pose_ambiguous=flags.get("pose_ambiguous"),
+                       pose_rival_cost_ratio=flags.get("pose_rival_cost_ratio"))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],
