@@ -85,13 +85,17 @@ def test_failed_pair_is_flagged_not_nan():
 
 SHARDED_SCRIPT = textwrap.dedent("""
     import jax, numpy as np
-    assert len(jax.devices()) == 4, jax.devices()
+    assert len(jax.devices()) == 2, jax.devices()
     from tests.test_batched import CONFIG, _noisy_flows
     from dtvsfm_jax.pipeline.batched import batch_mesh, estimate_poses
-    _, batch = _noisy_flows([1, 2, 3])  # 3 pairs on 4 devices: exercises the padding
+    _, batch = _noisy_flows([1, 2, 3])  # 3 pairs on 2 devices: exercises the padding
     sharded = estimate_poses(**batch, config=CONFIG, mesh=batch_mesh())
+    # The second call runs the compiled programs at once; concurrent executions on the
+    # simulated devices used to dead-lock here.
+    again = estimate_poses(**batch, config=CONFIG, mesh=batch_mesh())
+    np.testing.assert_array_equal(again.T, sharded.T)
     single = estimate_poses(**batch, config=CONFIG, mesh=batch_mesh(jax.devices()[:1]))
-    np.testing.assert_allclose(sharded.T, single.T, atol=5e-4)  # float32; batch 1 vs 3 fuses differently
+    np.testing.assert_allclose(sharded.T, single.T, atol=5e-4)  # float32; batch 2 vs 3 fuses differently
     # float32 round-off can flip a Levenberg-Marquardt accept/reject on a weakly observed
     # pixel; all but a handful of the 9216 depths must agree.
     close = np.isclose(np.asarray(sharded.depth_r), np.asarray(single.depth_r), rtol=1e-3, atol=1e-3)
@@ -101,9 +105,9 @@ SHARDED_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sharded_equals_single_device_on_four_simulated_devices():
+def test_sharded_equals_single_device_on_two_simulated_devices_and_runs_twice():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                PYTHONPATH=root)
     completed = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], cwd=root, env=env, capture_output=True,
                                text=True)

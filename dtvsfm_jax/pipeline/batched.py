@@ -8,7 +8,13 @@ its contiguous share of the pairs, runs the compiled vmapped pipeline on it (the
 dispatched asynchronously, so the devices work concurrently), and the per-device results
 are assembled into global arrays with ``NamedSharding(mesh, PartitionSpec("batch"))``
 (:func:`jax.make_array_from_single_device_arrays`). The pairs are independent, so no
-device ever waits for another.
+device ever waits for another. A compiled program belongs to one device, so the first call
+compiles the pipeline once per device.
+
+CPU devices run their shares one after another: every CPU device, simulated ones included,
+computes on the same host cores, and concurrent executions on simulated devices can
+dead-lock (the second call on a mesh of four simulated devices on a two-core machine hung
+at zero CPU load). On accelerators the shares run concurrently.
 
 Why not one SPMD program over the mesh: letting the partitioner split the vmapped
 pipeline inserts all-gathers (around ``lax.top_k`` of the grid sample and of the RANSAC),
@@ -130,6 +136,8 @@ def estimate_poses(flows_r2s, flows_s2r, confidences_r, confidences_s, K_r, K_s,
         chunk = [jax.device_put(x[index * share:(index + 1) * share], device) for x in inputs]
         chunk[-1] = jax.random.wrap_key_data(chunk[-1])
         shares[device] = _estimate_batch(*chunk, config=config)  # asynchronous dispatch
+        if device.platform == "cpu":
+            jax.block_until_ready(shares[device])  # one share at a time on the host's cores (module docstring)
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     local = list(shares.values())
 
