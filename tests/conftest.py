@@ -1,7 +1,8 @@
 """Shared fixtures: float64 switched on for one test and restored afterwards; the command line's
 persistent compilation cache off for every test (the tests that call ``dtvsfm`` in-process must
 neither write into the user's cache folder nor change JAX's global configuration); JAX's
-in-memory caches emptied when the process holds too many memory mappings.
+in-memory caches emptied when the process holds too many memory mappings (at the end of a
+module, or after a test where the count nears the limit).
 
 Why the last: XLA:CPU maps the code of every compiled kernel into a memory region of its
 own, and a jitted solver with its gradient holds a few thousand. The whole suite in one
@@ -27,9 +28,14 @@ def no_compile_cache():
         yield
 
 
-#: Empty JAX's caches after a test once the process holds more memory mappings than this, a
-#: quarter of the default ``vm.max_map_count``; one solver test with its gradients adds 2000 to 3000.
-MAPPING_BUDGET = 16384
+#: Empty JAX's caches at the end of a test module once the process holds more memory mappings
+#: than this, a quarter of the default ``vm.max_map_count``; one solver test with its gradients
+#: adds 2000 to 3000. The tests of one module share their configurations and sizes, so their
+#: compiled programs are kept until the module ends.
+MODULE_MAPPING_BUDGET = 16384
+#: Empty them after any test once the process holds more than this, half the default
+#: ``vm.max_map_count``: a module of many solver tests never gets near the limit.
+TEST_MAPPING_BUDGET = 32768
 _MAPS = Path("/proc/self/maps")
 
 
@@ -42,14 +48,26 @@ def _mapping_count() -> int | None:
         return None
 
 
-@pytest.fixture(autouse=True)
-def bounded_compiled_code():
-    """After the test: ``jax.clear_caches()`` when over :data:`MAPPING_BUDGET` mappings (always, without ``/proc``)."""
-    yield
+def _clear_compiled_code_over(budget: int) -> None:
+    """``jax.clear_caches()`` when the process holds more than ``budget`` mappings (always, without ``/proc``)."""
     count = _mapping_count()
-    if count is None or count > MAPPING_BUDGET:
+    if count is None or count > budget:
         jax.clear_caches()
         gc.collect()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def compiled_code_bounded_per_module():
+    """After the module: :func:`_clear_compiled_code_over` :data:`MODULE_MAPPING_BUDGET`."""
+    yield
+    _clear_compiled_code_over(MODULE_MAPPING_BUDGET)
+
+
+@pytest.fixture(autouse=True)
+def compiled_code_bounded_per_test():
+    """After the test: :func:`_clear_compiled_code_over` :data:`TEST_MAPPING_BUDGET`."""
+    yield
+    _clear_compiled_code_over(TEST_MAPPING_BUDGET)
 
 
 @pytest.fixture

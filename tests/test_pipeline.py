@@ -229,13 +229,12 @@ def test_bad_inputs_raise_input_error(pair):
 def test_ransac_method_choice_reaches_the_estimator(pair):
     """``ransac_method`` picks the host estimator: USAC_MAGSAC, and poselib where it is installed."""
     methods = ["usac_magsac"] + (["poselib"] if importlib.util.find_spec("poselib") else [])
+    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
     for method in methods:
-        config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method=method)),
-                                refinement=RefinementConfig(iterations=0))
-        result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
-                                                                                  pair.K, pair.K)
-        assert not result.failed and result.flags["ransac_method"] == method
-        errors = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
+        config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method=method)))
+        host = host_initial_pose(flow, None, pair.K, pair.K, config)
+        assert host.failure_reason is None and host.flags["ransac_method"] == method
+        errors = pose_error(np.asarray(host.initial.T, np.float64), pair.T_0to1, sign_ambiguous=False)
         assert errors.rotation < 0.2 and errors.translation < 1.0
     with pytest.raises(InputError, match="unknown essential-matrix method"):
         EssentialEstimatorConfig(method="magic")
@@ -269,14 +268,13 @@ def test_wba_keeps_a_nearly_exact_initial_pose(pair):
 def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair):
     """OpenCV's RANSAC keeps a minimal-sample pose (0.3 to 0.9 deg off here, depending on the
     sample); the MSAC polish takes every seed's start to within 0.02 deg."""
+    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
     for seed in (0, 1, 2):
         poses = {}
         for iterations in (0, 30):
-            config = PipelineConfig(ransac=HostRansacConfig(polish_iterations=iterations),
-                                    refinement=RefinementConfig(iterations=0), seed=seed)
-            result = TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s,
-                                                                                      pair.K, pair.K)
-            poses[iterations] = pose_error(result.T_ransac, pair.T_0to1, sign_ambiguous=False)
+            config = PipelineConfig(ransac=HostRansacConfig(polish_iterations=iterations), seed=seed)
+            initial = host_initial_pose(flow, None, pair.K, pair.K, config).initial
+            poses[iterations] = pose_error(np.asarray(initial.T, np.float64), pair.T_0to1, sign_ambiguous=False)
         assert poses[0].rotation > 0.2
         assert poses[30].rotation < 0.02 and poses[30].translation < 0.1
     with pytest.raises(InputError, match="polish_iterations must be non-negative"):
