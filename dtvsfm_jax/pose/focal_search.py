@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import cv2
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
@@ -92,9 +91,8 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
         return np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
 
     def evaluate(focal: float) -> float:
-        cv2.setRNGSeed(int(seed))
         K = intrinsics(focal)
-        tried[focal] = estimate_and_polish(points_r, points_s, K, K, profile_config, polish_iterations)
+        tried[focal] = estimate_and_polish(points_r, points_s, K, K, profile_config, polish_iterations, seed)
         return tried[focal].cost
 
     grid_costs = np.array([evaluate(float(f)) for f in grid])

@@ -274,10 +274,13 @@ def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimator
                         seed: int = 0) -> PolishedEstimate:
     """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish.
 
-    With ``config.homography_hypotheses`` the dominant plane's poses then compete with the
+    OpenCV's RANSAC draws from the process-global generator, so it is seeded with ``seed``
+    first: the same correspondences give the same pose whatever ran before. With
+    ``config.homography_hypotheses`` the dominant plane's poses then compete with the
     polished pose (:func:`with_plane_hypotheses`, its RANSAC seeded with ``seed``). Only a
     successful estimate is polished: where the estimator fails, so does this.
     """
+    cv2.setRNGSeed(int(seed))
     estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
     if not estimate.success:
         return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
