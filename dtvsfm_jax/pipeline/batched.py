@@ -13,8 +13,8 @@ compiles the pipeline once per device.
 
 CPU devices run their shares one after another: every CPU device, simulated ones included,
 computes on the same host cores, and concurrent executions on simulated devices can
-dead-lock (the second call on a mesh of four simulated devices on a two-core machine hung
-at zero CPU load). On accelerators the shares run concurrently.
+dead-lock (the second call on a mesh of two or of four simulated devices on a two-core
+machine hung at zero CPU load). On accelerators the shares run concurrently.
 
 Why not one SPMD program over the mesh: letting the partitioner split the vmapped
 pipeline inserts all-gathers (around ``lax.top_k`` of the grid sample and of the RANSAC),
