@@ -55,6 +55,12 @@ class NoisyGroundTruthFlow:
         return FlowPrediction(flow_r2s, flow_s2r, pair.valid_r.astype(np.float32), pair.valid_s.astype(np.float32))
 
 
+@pytest.fixture(scope="module")
+def noisy_flow(pair):
+    """The :class:`NoisyGroundTruthFlow` of ``pair`` (0.2 px of noise, no outliers) as the pipeline's DenseFlow."""
+    return DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
+
+
 def test_grid_sample_covers_every_cell_and_respects_quantile():
     height, width = 40, 60
     rng = np.random.default_rng(0)
@@ -157,16 +163,16 @@ def test_depths_the_flow_cannot_tell_from_infinity_are_reported_unknown(pair):
     assert np.mean(result.depth_r[masked & ~block] > 0) > 0.95
 
 
-def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_function(pair):
+def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_function(pair, noisy_flow):
     """The mask, round 0 and the refinement rounds, each compiled alone (as
     benchmarks/pipeline_speed.py times them), give refine_initial_pose's masks, poses and depths."""
     config = PipelineConfig(refinement=RefinementConfig(iterations=1))
-    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
     sparse = padded_sparse_matches(None)
     K = jnp.asarray(pair.K, jnp.float32)
-    initial = host_initial_pose(flow, None, pair.K, pair.K, config).initial
-    whole = refine_initial_pose_jit(flow, initial, K, K, sparse, config=config)
-    evidence = solver_jit(weighted_evidence, static_argnames="config")(flow, initial, K, K, sparse, config=config)
+    initial = host_initial_pose(noisy_flow, None, pair.K, pair.K, config).initial
+    whole = refine_initial_pose_jit(noisy_flow, initial, K, K, sparse, config=config)
+    evidence = solver_jit(weighted_evidence, static_argnames="config")(noisy_flow, initial, K, K, sparse,
+                                                                      config=config)
     first = solver_jit(first_bundle_adjustment, static_argnames=("wba", "depth_start"))(
         initial.T, evidence.forward, evidence.backward, K, K, wba=config.wba, depth_start=config.wba_depth_start)
     split = solver_jit(refinement_rounds, static_argnames=("refinement", "wba"))(
@@ -226,13 +232,12 @@ def test_bad_inputs_raise_input_error(pair):
         MaskConfig(gamma=2.0)
 
 
-def test_ransac_method_choice_reaches_the_estimator(pair):
+def test_ransac_method_choice_reaches_the_estimator(pair, noisy_flow):
     """``ransac_method`` picks the host estimator: USAC_MAGSAC, and poselib where it is installed."""
     methods = ["usac_magsac"] + (["poselib"] if importlib.util.find_spec("poselib") else [])
-    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
     for method in methods:
         config = PipelineConfig(ransac=HostRansacConfig(EssentialEstimatorConfig(method=method)))
-        host = host_initial_pose(flow, None, pair.K, pair.K, config)
+        host = host_initial_pose(noisy_flow, None, pair.K, pair.K, config)
         assert host.failure_reason is None and host.flags["ransac_method"] == method
         errors = pose_error(np.asarray(host.initial.T, np.float64), pair.T_0to1, sign_ambiguous=False)
         assert errors.rotation < 0.2 and errors.translation < 1.0
@@ -265,15 +270,14 @@ def test_wba_keeps_a_nearly_exact_initial_pose(pair):
         PipelineConfig(wba_depth_start="zeros")
 
 
-def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair):
+def test_polish_brings_the_opencv_ransac_pose_to_the_msac_minimum(pair, noisy_flow):
     """OpenCV's RANSAC keeps a minimal-sample pose (0.3 to 0.9 deg off here, depending on the
     sample); the MSAC polish takes every seed's start to within 0.02 deg."""
-    flow = DenseFlow.of(NoisyGroundTruthFlow(pair)(pair.image_r, pair.image_s))
     for seed in (0, 1, 2):
         poses = {}
         for iterations in (0, 30):
             config = PipelineConfig(ransac=HostRansacConfig(polish_iterations=iterations), seed=seed)
-            initial = host_initial_pose(flow, None, pair.K, pair.K, config).initial
+            initial = host_initial_pose(noisy_flow, None, pair.K, pair.K, config).initial
             poses[iterations] = pose_error(np.asarray(initial.T, np.float64), pair.T_0to1, sign_ambiguous=False)
         assert poses[0].rotation > 0.2
         assert poses[30].rotation < 0.02 and poses[30].translation < 0.1

@@ -274,8 +274,10 @@ def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimator
                         seed: int = 0) -> PolishedEstimate:
     """:func:`estimate_relative_pose_opencv` on pixel correspondences ``(N, 2)``, then ``iterations`` of the polish.
 
-    OpenCV's RANSAC draws from the process-global generator, so it is seeded with ``seed``
-    first: the same correspondences give the same pose whatever ran before. With
+    OpenCV's generator is process-global, so it is seeded with ``seed`` first, and the same
+    correspondences give the same pose whatever drew from it before (OpenCV 5.1.0's
+    essential-matrix RANSAC and USAC_MAGSAC gave the same pose for any state of it; the
+    seed keeps that true of builds whose RANSAC draws from it). With
     ``config.homography_hypotheses`` the dominant plane's poses then compete with the
     polished pose (:func:`with_plane_hypotheses`, its RANSAC seeded with ``seed``). Only a
     successful estimate is polished: where the estimator fails, so does this.
