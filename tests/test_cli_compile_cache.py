@@ -9,15 +9,17 @@ from dtvsfm_jax.cli.compile_cache import (CACHE_DIR_ENV, DISABLE_ENV, compile_ca
                                           configure_compile_cache)
 
 #: A fresh process: the CLI's cache setup, then one tiny jitted function; prints the folder
-#: used and how many programs came from the cache.
+#: used, that of the exported programs and how many programs came from the cache.
 TINY_PROGRAM = """
 import jax, jax.numpy as jnp
 from jax import monitoring
 from dtvsfm_jax.cli.compile_cache import configure_compile_cache
+from dtvsfm_jax.program_cache import program_cache_folder
 hits = []
 monitoring.register_event_listener(
     lambda event, **_: hits.append(event) if event == "/jax/compilation_cache/cache_hits" else None)
 print(configure_compile_cache())
+print(program_cache_folder())
 jax.jit(lambda x: jnp.sin(x) * 2.0 + 1.0)(jnp.ones(8)).block_until_ready()
 print(len(hits))
 """
@@ -28,8 +30,8 @@ def _run_tiny_program(**environment):
     env.update(environment)
     completed = subprocess.run([sys.executable, "-c", TINY_PROGRAM], env=env, capture_output=True, text=True,
                                check=True)
-    folder, hits = completed.stdout.split()
-    return folder, int(hits)
+    folder, exported, hits = completed.stdout.split()
+    return folder, exported, int(hits)
 
 
 def test_cache_folder_follows_the_environment(tmp_path, monkeypatch):
@@ -72,15 +74,15 @@ def test_main_hands_the_global_option_to_the_setup(tmp_path, monkeypatch, capsys
 
 def test_a_second_process_loads_what_the_first_compiled(tmp_path):
     folder = tmp_path / "cache"
-    used, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder)})
-    assert used == str(folder) and hits == 0
+    used, exported, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder)})
+    assert used == str(folder) and hits == 0 and exported == str(folder / "exported")
     written = sorted(path.name for path in folder.iterdir())
     assert any(name.startswith("jit__lambda") for name in written)  # compiled in milliseconds, cached anyway
-    used, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder)})
+    used, exported, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder)})
     assert hits == len(written) and sorted(path.name for path in folder.iterdir()) == written
 
 
 def test_turned_off_nothing_is_written(tmp_path):
     folder = tmp_path / "cache"
-    used, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder), DISABLE_ENV: "1"})
-    assert used == "None" and hits == 0 and not folder.exists()
+    used, exported, hits = _run_tiny_program(**{CACHE_DIR_ENV: str(folder), DISABLE_ENV: "1"})
+    assert used == "None" and exported == "None" and hits == 0 and not folder.exists()

@@ -6,7 +6,9 @@ the CPU that takes longer than running them. With the persistent cache JAX write
 compiled executable to a folder and a later process loads it instead of compiling again.
 An entry's key is the program after lowering, its compiler options, the JAX and jaxlib
 versions and the device, so a change of image size or of a static option gives new
-entries and never a stale one; tracing and lowering still run in every process.
+entries and never a stale one. Tracing and lowering still run in every process, except
+for the programs kept traced in the subfolder ``exported/`` (:mod:`dtvsfm_jax.program_cache`,
+turned on and off with this cache).
 
 Where: ``$DTVSFM_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/dtvsfm-jax/jax``, else
 ``~/.cache/dtvsfm-jax/jax``. Off: the global option ``dtvsfm --no-compile-cache ...`` or
@@ -28,6 +30,7 @@ from typing import Mapping
 import jax
 
 from dtvsfm_jax.checkpoints.user_cache import user_cache_root
+from dtvsfm_jax.program_cache import enable_program_cache
 
 #: Environment variable naming the cache folder (overrides the XDG default).
 CACHE_DIR_ENV = "DTVSFM_CACHE_DIR"
@@ -38,6 +41,9 @@ DISABLE_ENV = "DTVSFM_NO_COMPILE_CACHE"
 #: in well under a second but together about 5 s of a cold 640x480 ``run``; a cache entry
 #: costs only a file read.
 MIN_COMPILE_TIME_S = 0.0
+
+#: Subfolder of the cache folder with the exported (traced and lowered) programs.
+EXPORTED_SUBFOLDER = "exported"
 
 _TRUE_WORDS = ("1", "true", "yes", "on")
 
@@ -71,4 +77,5 @@ def configure_compile_cache(no_compile_cache: bool = False, environ: Mapping[str
         return None
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
+    enable_program_cache(directory / EXPORTED_SUBFOLDER)
     return directory

@@ -38,6 +38,8 @@ from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_
 from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatches, jax_initial_pose
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.wba import PoseUncertainty
+from dtvsfm_jax.program_cache import CachedProgram
+from solvers.compilation import compiler_options
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -149,8 +151,11 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
         K_s=geometry.K_s, focal_observed=geometry.focal_observed & success, history=geometry.history)
 
 
-#: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage).
-refine_initial_pose_jit = solver_jit(refine_initial_pose, static_argnames="config")
+#: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage), its lowered program kept across
+#: processes where the command line turns that on (:mod:`dtvsfm_jax.program_cache`).
+refine_initial_pose_jit = CachedProgram(solver_jit(refine_initial_pose, static_argnames="config"),
+                                        refine_initial_pose, "refine_initial_pose", static_argnames=("config",),
+                                        compiler_options=compiler_options)
 
 
 @partial(solver_jit, static_argnames="config")

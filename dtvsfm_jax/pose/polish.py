@@ -44,6 +44,7 @@ import numpy as np
 
 from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sampson_error_px, sampson_terms
+from dtvsfm_jax.program_cache import CachedProgram
 from solvers import LevenbergMarquardt, ProblemData, StructuredProblem, Unrolled, Variables, solve
 from solvers.lie import so3_exp
 
@@ -143,7 +144,8 @@ def refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterati
     return solution.x.globals.R, solution.x.globals.t, 2.0 * solution.cost
 
 
-_refine_jit = jax.jit(refine_pose_sampson, static_argnames="iterations")
+_refine_jit = CachedProgram(jax.jit(refine_pose_sampson, static_argnames="iterations"), refine_pose_sampson,
+                            "refine_pose_sampson", static_argnames=("iterations",))
 
 
 def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: float, iterations: int):
