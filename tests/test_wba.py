@@ -200,8 +200,11 @@ def test_gradients_match_finite_differences_and_each_other(x64):
         return gradient_loss(run(s, config, **moved))
 
     h = 1e-6
-    fd = np.array([(loss(h * e, CONVERGE) - loss(-h * e, CONVERGE)) / (2 * h) for e in np.eye(3)])
-    implicit = jax.grad(loss)(jnp.zeros(3), CONVERGE)
+    # one compiled program gives the loss for the differences and the implicit gradient at 0
+    value_and_implicit = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    fd = np.array([(value_and_implicit(h * e, CONVERGE)[0] - value_and_implicit(-h * e, CONVERGE)[0]) / (2 * h)
+                   for e in np.eye(3)])
+    implicit = value_and_implicit(jnp.zeros(3), CONVERGE)[1]
     unrolled = jax.grad(loss)(jnp.zeros(3), UNROLLED)
     np.testing.assert_allclose(implicit, fd, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(unrolled, fd, rtol=1e-4, atol=1e-6)

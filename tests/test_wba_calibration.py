@@ -122,10 +122,12 @@ def test_gradients_through_the_focal_match_central_differences(x64):
     for loss, calibration, adjoints in ((known_loss, "known", ("implicit",)),
                                         (shared_loss, "shared_focal", ("implicit", "unrolled"))):
         implicit_config = WBAConfig(solver=converge, calibration=calibration, focal_prior_weight=1e-2)
-        value = jax.jit(loss, static_argnums=1)
-        fd = np.array([(value(h * e, implicit_config) - value(-h * e, implicit_config)) / (2 * h) for e in np.eye(2)])
+        # one compiled program gives the loss for the differences and the implicit gradient at 0
+        value_and_implicit = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+        value = lambda eps: value_and_implicit(eps, implicit_config)[0]  # noqa: E731
+        fd = np.array([(value(h * e) - value(-h * e)) / (2 * h) for e in np.eye(2)])
         assert np.all(np.abs(fd) > 1e-4)  # the check is not vacuous
-        implicit = jax.jit(jax.grad(loss), static_argnums=1)(jnp.zeros(2), implicit_config)
+        implicit = value_and_implicit(jnp.zeros(2), implicit_config)[1]
         np.testing.assert_allclose(implicit, fd, rtol=1e-4, atol=1e-7)
         if "unrolled" in adjoints:
             unrolled_config = WBAConfig(solver=unrolled_solver, calibration=calibration, focal_prior_weight=1e-2,
