@@ -4,7 +4,8 @@ JAX's persistent compilation cache (:mod:`dtvsfm_jax.cli.compile_cache`) spares 
 process the compiling, but not the tracing and lowering that come before its lookup. For
 the programs of a pair these are seconds of Python: a warm 640x480 ``dtvsfm run`` spent
 about 1.3 s tracing and lowering the RANSAC pose's polish and about 2.7 s on the post-flow
-stage, which then ran in 0.1 s and 0.5 s. A :class:`CachedProgram` keeps the lowered
+stage, which then ran in 0.1 s and 0.5 s. The cached programs are these two and the JAX
+backend's post-flow pipeline (:data:`dtvsfm_jax.pipeline.post_flow.estimate_pose_from_flow`). A :class:`CachedProgram` keeps the lowered
 program itself. Its first call in any process exports it (:func:`jax.export.export`, the
 StableHLO of the jitted function) and writes it to a folder; a later process reads it back
 (:func:`jax.export.deserialize`) and calls it without tracing. The compiled executable

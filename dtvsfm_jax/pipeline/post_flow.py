@@ -25,7 +25,6 @@ identity pose and zero depth) when its RANSAC sample has fewer than
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -158,17 +157,23 @@ refine_initial_pose_jit = CachedProgram(solver_jit(refine_initial_pose, static_a
                                         compiler_options=compiler_options)
 
 
-@partial(solver_jit, static_argnames="config")
-def estimate_pose_from_flow(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches,
-                            key: jax.Array, config: PipelineConfig = PipelineConfig(),
-                            depth_network: DepthNetworkInputs | None = None) -> PoseEstimate:
+def pose_from_flow(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches, key: jax.Array,
+                   config: PipelineConfig = PipelineConfig(),
+                   depth_network: DepthNetworkInputs | None = None) -> PoseEstimate:
     """The JAX backend's post-flow pipeline: :func:`jax_initial_pose`, then :func:`refine_initial_pose`.
 
     ``config.ransac`` must be a :class:`~dtvsfm_jax.pose.ransac.RansacConfig`; ``key``
-    seeds the grid sample and the RANSAC hypotheses.
+    seeds the grid sample and the RANSAC hypotheses. Compiled as :data:`estimate_pose_from_flow`.
     """
     initial = jax_initial_pose(flow, K_r, K_s, sparse, key, config)
     return refine_initial_pose(flow, initial, K_r, K_s, sparse, config, depth_network)
+
+
+#: :func:`pose_from_flow` compiled (``config`` static), its lowered program kept across processes where the
+#: command line turns that on (:mod:`dtvsfm_jax.program_cache`).
+estimate_pose_from_flow = CachedProgram(solver_jit(pose_from_flow, static_argnames="config"), pose_from_flow,
+                                        "estimate_pose_from_flow", static_argnames=("config",),
+                                        compiler_options=compiler_options)
 
 
 def failure_reason(estimate: PoseEstimate, config: PipelineConfig) -> str | None:
