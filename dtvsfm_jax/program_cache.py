@@ -4,10 +4,11 @@ JAX's persistent compilation cache (:mod:`dtvsfm_jax.cli.compile_cache`) spares 
 process the compiling, but not the tracing and lowering that come before its lookup. For
 the programs of a pair these are seconds of Python: a warm 640x480 ``dtvsfm run`` spent
 about 1.3 s tracing and lowering the RANSAC pose's polish and about 2.7 s on the post-flow
-stage, which then ran in 0.1 s and 0.5 s. The cached programs are these two and the JAX
-backend's post-flow pipeline (:data:`dtvsfm_jax.pipeline.post_flow.estimate_pose_from_flow`). A :class:`CachedProgram` keeps the lowered
-program itself. Its first call in any process exports it (:func:`jax.export.export`, the
-StableHLO of the jitted function) and writes it to a folder; a later process reads it back
+stage, which then ran in 0.1 s and 0.5 s. A :class:`CachedProgram` keeps the lowered
+program itself; the cached programs are these two and the JAX backend's post-flow
+pipeline (:data:`dtvsfm_jax.pipeline.post_flow.estimate_pose_from_flow`). The first call
+in any process exports it (:func:`jax.export.export`, the StableHLO of the jitted
+function) and writes it to a folder; a later process reads it back
 (:func:`jax.export.deserialize`) and calls it without tracing. The compiled executable
 then comes from the compilation cache as before, so the program that runs is the one the
 plain call would have compiled.
@@ -16,8 +17,8 @@ An entry's key is a SHA-256 of:
 
 - the program's name;
 - :func:`source_digest`: every ``.py`` file of the ``dtvsfm_jax`` and ``solvers``
-  packages, the JAX and jaxlib versions, the default backend and ``jax_enable_x64`` (a
-  change of the code gives new entries, never a stale one);
+  packages, the JAX, jaxlib, Flax and numpy versions, the default backend and
+  ``jax_enable_x64`` (a change of the code gives new entries, never a stale one);
 - the ``repr`` of the static arguments (frozen dataclasses: a deterministic text);
 - the tree structure, shapes, dtypes and weak types of the other arguments.
 
@@ -82,9 +83,12 @@ def _package_sources_digest() -> str:
 
 def source_digest() -> str:
     """The code, versions and settings every key depends on (module docstring), as a hex digest."""
+    import flax
     import jaxlib
+    import numpy
 
-    settings = (jax.__version__, jaxlib.__version__, jax.default_backend(), bool(jax.config.jax_enable_x64))
+    settings = (jax.__version__, jaxlib.__version__, flax.__version__, numpy.__version__, jax.default_backend(),
+                bool(jax.config.jax_enable_x64))
     return hashlib.sha256((_package_sources_digest() + repr(settings)).encode()).hexdigest()
 
 
