@@ -2,12 +2,14 @@
 
 JAX's persistent compilation cache (:mod:`dtvsfm_jax.cli.compile_cache`) spares a later
 process the compiling, but not the tracing and lowering that come before its lookup. For
-the programs of a pair these are seconds of Python: a warm 640x480 ``dtvsfm run`` spent
-about 1.3 s tracing and lowering the RANSAC pose's polish and about 2.7 s on the post-flow
-stage, which then ran in 0.1 s and 0.5 s. A :class:`CachedProgram` keeps the lowered
-program itself; the cached programs are these two and the JAX backend's post-flow
-pipeline (:data:`dtvsfm_jax.pipeline.post_flow.estimate_pose_from_flow`). The first call
-in any process exports it (:func:`jax.export.export`, the StableHLO of the jitted
+the programs of a pair these are seconds of Python: in a warm 640x480 ``dtvsfm run`` the
+RANSAC stage took 1.8 s and the post-flow stage 3.2 s, against 0.16 s and 0.71 s once
+compiled in the process (``benchmarks/pipeline_speed.py --quick``), and the RANSAC pose's
+polish alone traced in 0.62 s and lowered in 0.68 s before its executable was read from
+the cache. A :class:`CachedProgram` keeps the lowered program itself; the cached
+programs are these two and the JAX backend's post-flow pipeline
+(:data:`dtvsfm_jax.pipeline.post_flow.estimate_pose_from_flow`). The first call in any
+process exports it (:func:`jax.export.export`, the StableHLO of the jitted
 function) and writes it to a folder; a later process reads it back
 (:func:`jax.export.deserialize`) and calls it without tracing. The compiled executable
 then comes from the compilation cache as before, so the program that runs is the one the
@@ -103,28 +105,26 @@ def _argument_signature(leaf) -> str | None:
 
 
 class CachedProgram:
-    """A jitted function whose lowered program is kept across processes (module docstring).
+    """``jit(fun, static_argnames=...)`` whose lowered program is kept across processes (module docstring).
 
     Args:
-      jitted: the function as the plain path calls it (``jax.jit`` or
-        :func:`solvers.compilation.jit` of ``fun``).
-      fun: the Python function that ``jitted`` compiles; it is exported as
-        ``jax.jit(fun, static_argnames=...)``.
+      fun: the Python function to compile.
       name: the program's name in the key (unique within the project).
       static_argnames: the keyword arguments that are static.
-      compiler_options: a function returning the XLA options of the outermost call, as
-        ``jitted`` would use them (:func:`solvers.compilation.compiler_options`).
+      jit: ``jax.jit``, or :func:`solvers.compilation.jit` for a program that contains the
+        solver; the plain path and the exported program's call are both compiled with it,
+        so both get the same compiler options.
     """
 
-    def __init__(self, jitted: Callable, fun: Callable, name: str, static_argnames: tuple[str, ...] = (),
-                 compiler_options: Callable[[], dict] = dict):
-        self.jitted = jitted
+    def __init__(self, fun: Callable, name: str, static_argnames: tuple[str, ...] = (), jit: Callable = jax.jit):
         self.fun = fun
         self.name = name
         self.static_argnames = tuple(static_argnames)
-        self.compiler_options = compiler_options
-        self._programs: dict[str, tuple[Callable, jax.tree_util.PyTreeDef]] = {}
-        self.__doc__ = getattr(jitted, "__doc__", None)
+        self.jit = jit
+        self.jitted = jit(fun, static_argnames=self.static_argnames)
+        #: Per key: the exported program's compiled call and its output tree, or None where JAX cannot export it.
+        self._programs: dict[str, tuple[Callable, jax.tree_util.PyTreeDef] | None] = {}
+        self.__doc__ = fun.__doc__
         self.__wrapped__ = fun
 
     def __call__(self, *args, **kwargs):
@@ -140,23 +140,23 @@ class CachedProgram:
                                         *signatures]).encode()).hexdigest()
         if key not in self._programs:
             self._programs[key] = self._read(key) or self._export(key, in_tree, statics, leaves)
+        if self._programs[key] is None:
+            return self.jitted(*args, **kwargs, **statics)
         call, out_tree = self._programs[key]
         return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
 
     def _path(self, key: str) -> Path:
         return _folder / f"{self.name}-{key[:32]}.exported"
 
-    def _callable(self, exported: jax.export.Exported) -> Callable:
-        return jax.jit(exported.call, compiler_options=self.compiler_options())
-
     def _read(self, key: str):
         try:
             serialized, out_tree = pickle.loads(self._path(key).read_bytes())
-            return self._callable(jax.export.deserialize(serialized)), out_tree
+            return self.jit(jax.export.deserialize(serialized).call), out_tree
         except Exception:  # absent, truncated or from an incompatible release: export again
             return None
 
     def _export(self, key: str, in_tree, statics: dict, leaves: list):
+        """Export, write and return the program; None where JAX cannot export it (a host callback, say)."""
         out_trees = []
 
         def flat(*flat_leaves):
@@ -165,12 +165,15 @@ class CachedProgram:
             out_trees.append(out_tree)
             return out_leaves
 
-        exported = jax.export.export(jax.jit(flat))(*leaves)
+        try:
+            exported = jax.export.export(jax.jit(flat))(*leaves)
+        except Exception:  # the plain path runs it instead, and raises there what is the function's own error
+            return None
         try:
             self._write(key, pickle.dumps((exported.serialize(), out_trees[0])))
         except (OSError, ImportError, pickle.PicklingError):
             pass  # an entry that cannot be written only costs the next process the tracing
-        return self._callable(exported), out_trees[0]
+        return self.jit(exported.call), out_trees[0]
 
     def _write(self, key: str, data: bytes) -> None:
         path = self._path(key)

@@ -23,8 +23,7 @@ def scaled_sine(x, y, *, scale):
 
 def fresh_program():
     """A new :class:`CachedProgram` of :func:`scaled_sine`: nothing in memory, as in a new process."""
-    return CachedProgram(jax.jit(scaled_sine, static_argnames="scale"), scaled_sine, "scaled_sine",
-                         static_argnames=("scale",))
+    return CachedProgram(scaled_sine, "scaled_sine", static_argnames=("scale",))
 
 
 @pytest.fixture
@@ -76,8 +75,19 @@ def test_a_static_argument_without_a_value_repr_is_not_keyed(cache_folder):
     def shifted(x, *, tag):
         return x + 1.0
 
-    program = CachedProgram(jax.jit(shifted, static_argnames="tag"), shifted, "shifted", static_argnames=("tag",))
+    program = CachedProgram(shifted, "shifted", static_argnames=("tag",))
     np.testing.assert_array_equal(program(jnp.zeros(3), tag=Opaque()), np.ones(3))
+    assert not cache_folder.exists()
+
+
+def test_a_program_jax_cannot_export_runs_the_plain_way(cache_folder):
+    def with_host_callback(x):  # a host callback has no stable serialised form: export refuses it
+        doubled = jax.pure_callback(lambda v: np.asarray(v) * 2.0, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+        return doubled + 1.0
+
+    program = CachedProgram(with_host_callback, "with_host_callback")
+    for _ in range(2):
+        np.testing.assert_array_equal(program(jnp.arange(3.0)), [1.0, 3.0, 5.0])
     assert not cache_folder.exists()
 
 

@@ -36,9 +36,8 @@ from dtvsfm_jax.pipeline.config import PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import confident_inlier_mask, epipolar_inliers
 from dtvsfm_jax.pipeline.initial_pose import DenseFlow, InitialPose, SparseMatches, jax_initial_pose
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
-from dtvsfm_jax.wba import PoseUncertainty
 from dtvsfm_jax.program_cache import CachedProgram
-from solvers.compilation import compiler_options
+from dtvsfm_jax.wba import PoseUncertainty
 from solvers.compilation import jit as solver_jit
 from solvers.lie import se3_inverse
 
@@ -152,9 +151,8 @@ def refine_initial_pose(flow: DenseFlow, initial: InitialPose, K_r: jax.Array, K
 
 #: :func:`refine_initial_pose` compiled (the host backend's post-RANSAC stage), its lowered program kept across
 #: processes where the command line turns that on (:mod:`dtvsfm_jax.program_cache`).
-refine_initial_pose_jit = CachedProgram(solver_jit(refine_initial_pose, static_argnames="config"),
-                                        refine_initial_pose, "refine_initial_pose", static_argnames=("config",),
-                                        compiler_options=compiler_options)
+refine_initial_pose_jit = CachedProgram(refine_initial_pose, "refine_initial_pose", static_argnames=("config",),
+                                        jit=solver_jit)
 
 
 def pose_from_flow(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: SparseMatches, key: jax.Array,
@@ -171,9 +169,8 @@ def pose_from_flow(flow: DenseFlow, K_r: jax.Array, K_s: jax.Array, sparse: Spar
 
 #: :func:`pose_from_flow` compiled (``config`` static), its lowered program kept across processes where the
 #: command line turns that on (:mod:`dtvsfm_jax.program_cache`).
-estimate_pose_from_flow = CachedProgram(solver_jit(pose_from_flow, static_argnames="config"), pose_from_flow,
-                                        "estimate_pose_from_flow", static_argnames=("config",),
-                                        compiler_options=compiler_options)
+estimate_pose_from_flow = CachedProgram(pose_from_flow, "estimate_pose_from_flow", static_argnames=("config",),
+                                        jit=solver_jit)
 
 
 def failure_reason(estimate: PoseEstimate, config: PipelineConfig) -> str | None:

@@ -144,8 +144,7 @@ def refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterati
     return solution.x.globals.R, solution.x.globals.t, 2.0 * solution.cost
 
 
-_refine_jit = CachedProgram(jax.jit(refine_pose_sampson, static_argnames="iterations"), refine_pose_sampson,
-                            "refine_pose_sampson", static_argnames=("iterations",))
+_refine_jit = CachedProgram(refine_pose_sampson, "refine_pose_sampson", static_argnames=("iterations",))
 
 
 def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: float, iterations: int):
