@@ -1,11 +1,14 @@
 """The pipeline with the intrinsics withheld: the fundamental-matrix start, the estimated K, the JAX backend."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from test_pipeline import NoisyGroundTruthFlow
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
+from dtvsfm_jax.pipeline import initial_pose
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
@@ -31,6 +34,22 @@ def test_shared_focal_without_intrinsics_starts_from_the_search_and_recovers_the
     assert errors.rotation < 0.2 and errors.translation < 1.0
     assert np.asarray(summary["pose_covariance"]).shape == (7, 7) and summary["pose_covariance_tangent"][-1] == "log_focal"
     assert 0.0 < summary["focal_std_px"][0] < 0.05 * focal
+
+
+def test_a_flat_focal_profile_makes_the_focal_unobserved_whatever_the_bundle_adjustment_says(pair, monkeypatch):
+    config = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal", "refinement.iterations": 0})
+    run = lambda: TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)  # noqa: E731
+    sharp = run()
+    assert sharp.flags["focal_profile_determined"] and sharp.flags["focal_profile_contrast"] >= 0.1
+    assert sharp.flags["focal_observed"] == [True]
+    search = initial_pose.search_focal
+    monkeypatch.setattr(initial_pose, "search_focal",
+                        lambda *args, **kwargs: dataclasses.replace(search(*args, **kwargs), contrast=0.01,
+                                                                    determined=False))
+    flat = run()
+    assert flat.flags["focal_profile_contrast"] == 0.01 and flat.flags["focal_profile_determined"] is False
+    assert flat.flags["focal_observed"] == [False]
+    np.testing.assert_array_equal(flat.T_0to1, sharp.T_0to1)  # a flag only: the estimate is the same
 
 
 def test_jax_backend_starts_from_the_focal_prior_and_two_focals_come_back(pair):

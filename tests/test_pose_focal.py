@@ -7,7 +7,7 @@ import pytest
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
-from dtvsfm_jax.pose.focal_search import search_focal
+from dtvsfm_jax.pose.focal_search import CONTRAST_RATIO, MIN_CONTRAST, profile_contrast, search_focal
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
 
 
@@ -70,6 +70,33 @@ def test_focal_search_finds_the_focal_of_least_msac_cost_and_its_pose():
     p_r, p_s = correspondences(K_wide, K_wide, R, t, 600, rng, noise_px=0.1)
     edge = search_focal(p_r, p_s, K[:2, 2], (640, 480), config, 30, 768.0, 0)
     assert not edge.bracketed and edge.focal == 768.0 and edge.costs[0] == edge.costs.min()
+
+
+def test_profile_contrast_is_the_smaller_rise_a_fifth_either_side_in_log_focal():
+    candidates, costs = np.array([100.0, 200.0, 400.0]), np.array([3.0, 1.0, 2.0])
+    fraction = np.log(CONTRAST_RATIO) / np.log(2.0)  # of the way from 200 to 400 (or to 100) in log f
+    assert profile_contrast(candidates, costs, 200.0) == pytest.approx(min(fraction * 1.0, fraction * 2.0))
+    # an infinite cost (a failed RANSAC) is left out; beyond the ends the profile is constant
+    with_failure = profile_contrast(np.array([100.0, 150.0, 200.0, 400.0]), np.array([3.0, np.inf, 1.0, 2.0]), 200.0)
+    assert with_failure == pytest.approx(fraction)
+    # at the end: the cost beyond it is its own, the cost inside lower, so the contrast is negative
+    assert profile_contrast(candidates, costs, 400.0) == pytest.approx(-fraction / 2.0)
+    assert profile_contrast(candidates, np.array([np.inf, 1.0, np.inf]), 200.0) == 0.0
+
+
+def test_a_pure_translation_leaves_the_focal_undetermined_a_rotation_determines_it():
+    """Without rotation ``F ~ [K t]_x`` fits every focal length exactly: the profile is flat."""
+    rng = np.random.default_rng(7)
+    K = camera(560.0, image_centre(640, 480))
+    config = EssentialEstimatorConfig(method="usac_magsac")
+    searches = {}
+    for name, rotation in (("translation", np.zeros(3)), ("rotation", np.array([0.08, 0.3, -0.05]))):
+        p_r, p_s = correspondences(K, K, cv2.Rodrigues(rotation)[0], np.array([0.9, 0.15, 0.25]), 600, rng,
+                                   noise_px=0.3)
+        searches[name] = search_focal(p_r, p_s, K[:2, 2], (640, 480), config, 30, 768.0, 0)
+    flat, sharp = searches["translation"], searches["rotation"]
+    assert flat.success and not flat.determined and flat.contrast < 0.02
+    assert sharp.determined and sharp.contrast > 5 * MIN_CONTRAST and sharp.focal == pytest.approx(560.0, rel=0.03)
 
 
 def test_fundamental_ransac_is_seeded_finds_the_outliers_and_its_F_gives_the_focal():

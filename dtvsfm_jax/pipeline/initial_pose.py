@@ -232,7 +232,8 @@ def host_initial_pose(flow: DenseFlow, sparse: SparseCorrespondences | None, K_r
         hypothesis, rival = search.hypothesis, (search.rival_cost_ratio, search.rival_rotation_deg)
         message = "" if success else "no essential matrix at any searched focal length"
         flags.update(bougnoux_focals=[f for f in bougnoux if np.isfinite(f)],
-                     fundamental_inliers=int(fundamental.inlier_mask.sum()))
+                     fundamental_inliers=int(fundamental.inlier_mask.sum()),
+                     focal_profile_contrast=float(search.contrast), focal_profile_determined=bool(search.determined))
     flags.update(ransac_method=method, ransac_fallback=fallback, ransac_message=message,
                  num_inliers=int(inliers.sum()), pose_hypothesis=hypothesis, **pose_ambiguity_flags(*rival, ransac))
     if not success:

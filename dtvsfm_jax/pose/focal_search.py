@@ -30,6 +30,21 @@ function of ``f``. The search is no guarantee
 either: where the rotation is small the profile ``C(f)`` is flat and noise decides its
 minimum; the bundle adjustment then refines the start
 (:mod:`dtvsfm_jax.wba.calibration`).
+
+Whether the profile determines the focal length: its contrast (:func:`profile_contrast`)
+is the smaller relative rise of the cost from the chosen ``f`` to ``f * CONTRAST_RATIO``
+and to ``f / CONTRAST_RATIO`` (20% either way; the profile linearly interpolated in
+``log f``, clamped at the grid's ends), and the search counts the focal length as
+``determined`` where the minimum is bracketed and the contrast is at least
+:data:`MIN_CONTRAST`. A rise of 10% is one no flat profile reached on the ScanNet sample's
+640x480 classical flow, where every matched pair's contrast was either at least 0.25 or
+at most 0.05 (``benchmarks/self_calibration.py``): the flat profiles' focal lengths were
+28 to 73% off, the sharp ones' 2 to 22%. The bundle adjustment's own test of the focal
+(``WBAResult.focal_observed``: the prior's share of its information) does not see a flat
+profile: it takes the flow's errors for independent per-pixel noise, while the errors of a
+dense flow are correlated over whole regions. On those pairs, bundle adjustments started
+at focal lengths 20% apart ended at focal lengths as far apart, with final costs within 4%
+of each other, each with a predicted standard deviation of the focal under 1 px.
 """
 
 from __future__ import annotations
@@ -44,6 +59,10 @@ from dtvsfm_jax.pose.host_estimator import estimate_and_polish, with_plane_hypot
 #: The searched focal lengths, in units of the longer image side.
 SEARCH_RANGE = (0.4, 2.8)
 SEARCH_POINTS = 25
+#: The factor either side of the chosen focal length at which the profile's contrast is read.
+CONTRAST_RATIO = 1.2
+#: The least contrast of a profile that determines the focal length (module docstring).
+MIN_CONTRAST = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +72,10 @@ class FocalSearch:
     ``success`` False where no candidate gave a pose (``T`` the identity, ``focal`` NaN);
     ``bracketed`` False where the least cost lay at an end of the grid and the fallback
     was returned; ``candidates`` and ``costs`` the searched focal lengths (pixels) and
-    their MSAC costs (``inf`` where the RANSAC failed); ``hypothesis``, ``rival_cost_ratio``
+    their MSAC costs (``inf`` where the RANSAC failed); ``contrast`` the profile's
+    :func:`profile_contrast` at the chosen focal length (0 where the search brackets no
+    minimum) and ``determined`` whether it is bracketed with a contrast of at least
+    :data:`MIN_CONTRAST` (module docstring); ``hypothesis``, ``rival_cost_ratio``
     and ``rival_rotation_deg`` the chosen pose's, as
     :class:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate` has them (at the chosen focal
     length).
@@ -67,9 +89,30 @@ class FocalSearch:
     method: str
     candidates: np.ndarray
     costs: np.ndarray
+    contrast: float
+    determined: bool
     hypothesis: str = "essential"
     rival_cost_ratio: float = float("inf")
     rival_rotation_deg: float = float("nan")
+
+
+def profile_contrast(candidates: np.ndarray, costs: np.ndarray, focal: float) -> float:
+    """``min(C(f r) / C(f) - 1, C(f / r) / C(f) - 1)``, ``r = CONTRAST_RATIO``, of a cost profile at ``focal``.
+
+    ``C`` interpolates the finite costs linearly in ``log f`` and is constant beyond the
+    searched candidates' ends; 0 where ``C(f)`` is not positive or fewer than two costs
+    are finite.
+    """
+    finite = np.isfinite(costs)
+    if finite.sum() < 2:
+        return 0.0
+    log_f, values = np.log(candidates[finite]), costs[finite]
+    order = np.argsort(log_f)
+    cost = lambda f: float(np.interp(np.log(f), log_f[order], values[order]))  # noqa: E731
+    at = cost(focal)
+    if not at > 0:
+        return 0.0
+    return min(cost(focal * CONTRAST_RATIO), cost(focal / CONTRAST_RATIO)) / at - 1.0
 
 
 def search_focal(points_r, points_s, principal, image_size: tuple[int, int], config: EssentialEstimatorConfig,
@@ -115,8 +158,10 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     if config.homography_hypotheses:
         chosen = with_plane_hypotheses(chosen, points_r, points_s, intrinsics(best), intrinsics(best), config,
                                        polish_iterations, seed)
+    contrast = profile_contrast(candidates, costs, best) if bracketed else 0.0
+    determined = bracketed and contrast >= MIN_CONTRAST
     if not np.isfinite(chosen.cost):
         return FocalSearch(float("nan"), np.eye(4), np.zeros(len(points_r), bool), False, bracketed,
-                           chosen.estimate.method, candidates, costs, chosen.hypothesis)
+                           chosen.estimate.method, candidates, costs, contrast, False, chosen.hypothesis)
     return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs,
-                       chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)
+                       contrast, determined, chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)
