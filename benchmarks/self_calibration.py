@@ -16,8 +16,9 @@ each mode runs the first pair once untimed first, so compilation is not timed); 
 withheld mode the median relative error of the final focal length (over the pairs that
 did not fail, ``n_focal_error``) and of its start against the true focal length (the mean
 of the true ``fx`` and ``fy`` of the evaluated images), how many starts came from the size prior, the pairs whose focal the flag
-``focal_observed`` says the data did not decide, and the median final focal error over
-the matched pairs with the flag true and with it false.
+``focal_observed`` says the data did not decide, and the number of matched pairs whose
+focal search's profile did not determine the focal (``focal_profile_determined`` false)
+with the median final focal error of those and of the others.
 
 Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
 beside the repository, skipped with a message where absent; 15 pairs at 640x480, the
@@ -97,7 +98,8 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
                              focal_start_error_rel=abs(result.flags["focal_start_r"] / true_focal - 1.0)
                              if "focal_start_r" in result.flags else None,
                              focal_observed=result.flags.get("focal_observed"), focal_std_px=result.focal_std_px,
-                             focal_profile_contrast=result.flags.get("focal_profile_contrast"))
+                             focal_profile_contrast=result.flags.get("focal_profile_contrast"),
+                             focal_profile_determined=result.flags.get("focal_profile_determined"))
             row[mode] = entry
         rows.append(row)
         print(f"{sample.name0}: " + ", ".join(
@@ -119,12 +121,13 @@ def summarise(rows: list[dict]) -> dict:
     final = [entry["focal_error_rel"] for entry in withheld if not entry["failed"]]
     starts = [entry["focal_start_error_rel"] for entry in withheld if entry.get("focal_start_error_rel") is not None]
     matched = [entry for entry in withheld if not entry["failed"]]
-    observed = [entry["focal_error_rel"] for entry in matched if entry["focal_observed"] == [True]]
-    flagged = [entry["focal_error_rel"] for entry in matched if entry["focal_observed"] == [False]]
+    determined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"]]
+    undetermined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"] is False]
     summary["shared_focal"].update(
         median_focal_error_rel=float(np.median(final)) if final else None, n_focal_error=len(final),
-        median_focal_error_rel_observed=float(np.median(observed)) if observed else None,
-        median_focal_error_rel_not_observed=float(np.median(flagged)) if flagged else None,
+        n_focal_profile_undetermined=len(undetermined),
+        median_focal_error_rel_profile_determined=float(np.median(determined)) if determined else None,
+        median_focal_error_rel_profile_undetermined=float(np.median(undetermined)) if undetermined else None,
         median_focal_start_error_rel=float(np.median(starts)) if starts else None,
         n_focal_from_size_prior=sum(entry.get("focal_source") == "size_prior" for entry in withheld),
         n_focal_not_observed=sum(entry.get("focal_observed") == [False] for entry in withheld))

@@ -36,7 +36,7 @@ def test_shared_focal_without_intrinsics_starts_from_the_search_and_recovers_the
     assert 0.0 < summary["focal_std_px"][0] < 0.05 * focal
 
 
-def test_a_flat_focal_profile_makes_the_focal_unobserved_whatever_the_bundle_adjustment_says(pair, monkeypatch):
+def test_the_focal_profile_flags_come_from_the_search_and_change_no_estimate(pair, monkeypatch):
     config = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal", "refinement.iterations": 0})
     run = lambda: TwoViewSfM(config, flow_backend=NoisyGroundTruthFlow(pair)).run(pair.image_r, pair.image_s)  # noqa: E731
     sharp = run()
@@ -48,8 +48,9 @@ def test_a_flat_focal_profile_makes_the_focal_unobserved_whatever_the_bundle_adj
                                                                     determined=False))
     flat = run()
     assert flat.flags["focal_profile_contrast"] == 0.01 and flat.flags["focal_profile_determined"] is False
-    assert flat.flags["focal_observed"] == [False]
+    assert flat.flags["focal_observed"] == [True]  # the bundle adjustment's own test is another flag
     np.testing.assert_array_equal(flat.T_0to1, sharp.T_0to1)  # a flag only: the estimate is the same
+    np.testing.assert_array_equal(flat.K_r, sharp.K_r)
 
 
 def test_jax_backend_starts_from_the_focal_prior_and_two_focals_come_back(pair):

@@ -147,8 +147,7 @@ def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str
       flow: the run's :class:`~dtvsfm_jax.flow.base.FlowPrediction`.
       flags: what happened so far (RANSAC method, counts, the focal lengths' start); the
         WBA's status, the parallax and covariance flags and ``focal_observed`` are added
-        from ``estimate``, ``focal_observed`` False where the focal search's profile did
-        not determine the start (``flags["focal_profile_determined"]`` False).
+        from ``estimate``.
       timings_ms: wall time per stage.
       K_r, K_s: the starting intrinsics (or None), the result's where it has no estimate.
       calibration: the calibration mode.
@@ -161,8 +160,7 @@ def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str
         flags = {**flags, "num_inliers": int(estimate.num_inliers),
                  "wba_status": Status(int(estimate.history.status[-1])).name.lower(),
                  "parallax_ok": bool(estimate.parallax_ok), "covariance_ok": bool(estimate.uncertainty.ok),
-                 "focal_observed": [bool(b) and flags.get("focal_profile_determined") is not False
-                                    for b in np.asarray(estimate.focal_observed)]}
+                 "focal_observed": [bool(b) for b in np.asarray(estimate.focal_observed)]}
     if failure_reason is not None:
         zeros = np.zeros(flow.shape, np.float32)
         return TwoViewResult(

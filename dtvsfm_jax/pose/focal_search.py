@@ -45,6 +45,11 @@ profile: it takes the flow's errors for independent per-pixel noise, while the e
 dense flow are correlated over whole regions. On those pairs, bundle adjustments started
 at focal lengths 20% apart ended at focal lengths as far apart, with final costs within 4%
 of each other, each with a predicted standard deviation of the focal under 1 px.
+
+What a flat profile does not say: with independent errors (the true flow plus Gaussian
+noise) the many pixels of a dense flow average the noise out, and the bundle adjustment
+recovers the focal length from a flat profile too; the flag is evidence about real flow,
+whose errors are not independent.
 """
 
 from __future__ import annotations
