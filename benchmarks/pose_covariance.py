@@ -1,7 +1,7 @@
 """Is the WBA's pose covariance calibrated? Synthetic pairs with known flow noise, and the ScanNet sample.
 
 ``python benchmarks/pose_covariance.py --json PATH [--quick] [--pairs N] [--size W H] [--noise PX]
-[--scannet DIR]``
+[--noise-blur-px B] [--scannet DIR]``
 
 Synthetic (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from
 :data:`SYNTHETIC_SEED0`): the true flow of both directions plus noise drawn exactly as
@@ -25,12 +25,24 @@ the estimate ``u``) are compared with the predicted ``Cov_w`` and ``Cov_dir``:
   ran out of iterations short of one is further off than its covariance says.
 * ``spearman_rotation`` / ``spearman_translation``: Spearman's rank correlation of the
   predicted standard deviation with the true error over the pairs.
+* ``median_correlation_area``: the residuals' correlation area the covariance was
+  inflated by (:mod:`dtvsfm_jax.wba.residual_correlation`; 1 for independent residuals).
+
+Three synthetic cases run on the same pairs: ``synthetic``, the noise as above;
+``synthetic_correlated``, the noise of each component smoothed by a Gaussian of
+``--noise-blur-px`` pixels and scaled back to the same per-pixel variance (correlation
+area ``4 pi B^2``), with the covariance as the WBA reports it; and
+``synthetic_correlated_uncorrected``, the same with ``WBAConfig.correlation_radius_px = 0``
+(the covariance of independent residuals).
 
 ScanNet (with ``--scannet DIR``, the 15-pair sample at 640x480; the classical flow takes
 about 11 s a pair): the whole pipeline at its defaults; per pair the predicted standard
 deviations and the true errors, Spearman's correlation of the two over the successful
 pairs (rotation, translation direction, and ``max`` of the two against the pose error),
-and the 2-sigma fractions (the flow's errors are neither independent nor Gaussian there).
+the 2-sigma fractions (the flow's errors are neither independent nor Gaussian there), the
+median ratio of the true error to the predicted standard deviation, and the same
+Spearman correlations and ratios for the standard deviations of the independent model
+(``_independent``: the reported ones over ``sqrt(A)``, ``A`` the pair's correlation area).
 Timings are wall-clock medians after compilation, on whatever machine runs this.
 """
 
@@ -41,8 +53,10 @@ import dataclasses
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,17 +84,26 @@ TWO_SIGMA = 0.9545
 MONTE_CARLO_DRAWS = 4000
 
 
-@solver_jit
-def _solve(T_init, flow_r, flow_s, weight_r, weight_s, K):
+@partial(solver_jit, static_argnames=("radius",))
+def _solve(T_init, flow_r, flow_s, weight_r, weight_s, K, radius: int):
     height, width = weight_r.shape
     grid = pixel_grid(height, width, flow_r.dtype).reshape(-1, 2)
     depth_r = triangulate_depth(T_init, K, K, grid, grid + flow_r.reshape(-1, 2)).reshape(height, width)
     depth_s = triangulate_depth(se3_inverse(T_init), K, K, grid, grid + flow_s.reshape(-1, 2)).reshape(height, width)
     return solve_wba_dense(T_init, flow_r, flow_s, weight_r, weight_s, K, K, depth_r, depth_s,
-                           config=WBAConfig(solver=SOLVER))
+                           config=WBAConfig(solver=SOLVER, correlation_radius_px=radius))
 
 
-def _noisy_pair(seed: int, size: tuple[int, int], noise_px: float):
+def _unit_noise(rng, shape, blur_px: float):
+    """``N(0, 1)`` per pixel and component, smoothed by a Gaussian of ``blur_px`` and rescaled to unit variance."""
+    noise = rng.normal(size=shape).astype(np.float32)
+    if blur_px <= 0:
+        return noise
+    smooth = np.stack([cv2.GaussianBlur(noise[..., c], (0, 0), blur_px) for c in range(shape[-1])], axis=-1)
+    return smooth / smooth.std()
+
+
+def _noisy_pair(seed: int, size: tuple[int, int], noise_px: float, blur_px: float = 0.0):
     """``(inputs of _solve, T_true)`` of one synthetic pair (module docstring)."""
     pair = render_pair(seed, SceneConfig(width=size[0], height=size[1]))
     rng = np.random.default_rng(seed)
@@ -88,7 +111,8 @@ def _noisy_pair(seed: int, size: tuple[int, int], noise_px: float):
     def direction(flow, valid):
         weight = rng.uniform(0.3, 1.0, valid.shape) * valid
         scale = noise_px / np.sqrt(np.where(weight > 0, weight, 1.0))
-        return (flow + scale[..., None] * rng.normal(size=flow.shape)).astype(np.float32), weight.astype(np.float32)
+        noisy = flow + scale[..., None] * _unit_noise(rng, flow.shape, blur_px)
+        return noisy.astype(np.float32), weight.astype(np.float32)
 
     flow_r, weight_r = direction(pair.flow_r2s, pair.valid_r)
     flow_s, weight_s = direction(pair.flow_s2r, pair.valid_s)
@@ -136,19 +160,21 @@ def _calibration(rows: list[dict]) -> dict:
         "mean_rotation_mahalanobis_sq": fraction([r["rotation_mahalanobis_sq"] for r in rows]),
         "median_rotation_mahalanobis_sq": float(np.median([r["rotation_mahalanobis_sq"] for r in rows])) if rows else None,
         "median_residual_std_px": float(np.median([r["residual_std_px"] for r in rows])) if rows else None,
+        "median_correlation_area": float(np.median([r["correlation_area"] for r in rows])) if rows else None,
         "spearman_rotation": _spearman([r["rotation_std_deg"] for r in rows], [r["rotation_error_deg"] for r in rows]),
         "spearman_translation": _spearman([r["translation_direction_std_deg"] for r in rows],
                                           [r["translation_direction_error_deg"] for r in rows]),
     }
 
 
-def run_synthetic(count: int, size: tuple[int, int], noise_px: float) -> dict:
+def run_synthetic(count: int, size: tuple[int, int], noise_px: float, blur_px: float = 0.0,
+                  radius: int = WBAConfig().correlation_radius_px) -> dict:
     rng = np.random.default_rng(0)
     rows, times = [], []
     for k in range(count):
-        inputs, T_true = _noisy_pair(SYNTHETIC_SEED0 + k, size, noise_px)
+        inputs, T_true = _noisy_pair(SYNTHETIC_SEED0 + k, size, noise_px, blur_px)
         start = time.perf_counter()
-        result = jax.block_until_ready(_solve(*inputs))
+        result = jax.block_until_ready(_solve(*inputs, radius=radius))
         times.append(1000.0 * (time.perf_counter() - start))
         T = np.asarray(result.T, np.float64)
         u = jax.device_get(result.uncertainty)
@@ -159,7 +185,7 @@ def run_synthetic(count: int, size: tuple[int, int], noise_px: float) -> dict:
         sigma_R = np.deg2rad(float(u.rotation_std_deg))
         rows.append({
             "seed": SYNTHETIC_SEED0 + k, "ok": bool(u.ok), "status": int(result.status),
-            "residual_std_px": float(np.sqrt(u.residual_variance)),
+            "residual_std_px": float(np.sqrt(u.residual_variance)), "correlation_area": float(u.correlation_area),
             "rotation_error_deg": float(np.rad2deg(np.linalg.norm(e_R))),
             "translation_direction_error_deg": float(np.rad2deg(np.linalg.norm(e_t))),
             "rotation_std_deg": float(u.rotation_std_deg),
@@ -174,8 +200,8 @@ def run_synthetic(count: int, size: tuple[int, int], noise_px: float) -> dict:
     ok = [row for row in rows if row["ok"]]
     converged = [row for row in ok if row["status"] == Status.CONVERGED]
     return {
-        "n_pairs": count, "n_ok": len(ok), "size": list(size), "noise_px": noise_px,
-        **_calibration(ok),
+        "n_pairs": count, "n_ok": len(ok), "size": list(size), "noise_px": noise_px, "noise_blur_px": blur_px,
+        "correlation_radius_px": radius, **_calibration(ok),
         "converged": {"n_pairs": len(converged), **_calibration(converged)},
         "median_solve_ms_after_compile": float(np.median(times[1:])) if len(times) > 1 else None,
         "per_pair": rows,
@@ -195,7 +221,11 @@ def run_scannet(folder: Path, limit: int | None) -> dict:
             row.update(rotation_error_deg=float(errors.rotation), translation_error_deg=float(errors.translation),
                        pose_error_deg=float(errors.pose), rotation_std_deg=result.rotation_std_deg,
                        translation_direction_std_deg=result.translation_direction_std_deg,
-                       residual_std_px=result.residual_std_px)
+                       residual_std_px=result.residual_std_px,
+                       correlation_area=result.flags.get("residual_correlation_area"))
+            root = np.sqrt(row["correlation_area"])  # the standard deviations of the independent model
+            row.update(rotation_std_deg_independent=row["rotation_std_deg"] / root,
+                       translation_direction_std_deg_independent=row["translation_direction_std_deg"] / root)
         rows.append(row)
         print(f"scannet {sample.name0}: {row}", file=sys.stderr)
     ok = [row for row in rows if not row["failed"] and row["covariance_ok"]]
@@ -203,9 +233,16 @@ def run_scannet(folder: Path, limit: int | None) -> dict:
     def column(key):
         return [row[key] for row in ok]
 
+    def median_ratio(error_key, std_key):
+        return float(np.median([r[error_key] / r[std_key] for r in ok])) if ok else None
+
     return {
         "n_pairs": len(rows), "n_used": len(ok),
         "spearman_rotation": _spearman(column("rotation_std_deg"), column("rotation_error_deg")),
+        "spearman_rotation_independent": _spearman(column("rotation_std_deg_independent"),
+                                                   column("rotation_error_deg")),
+        "spearman_translation_independent": _spearman(column("translation_direction_std_deg_independent"),
+                                                      column("translation_error_deg")),
         "spearman_translation": _spearman(column("translation_direction_std_deg"), column("translation_error_deg")),
         "spearman_pose": _spearman([max(r["rotation_std_deg"], r["translation_direction_std_deg"]) for r in ok],
                                    column("pose_error_deg")),
@@ -214,6 +251,12 @@ def run_scannet(folder: Path, limit: int | None) -> dict:
         "translation_error_below_2_std": float(np.mean([r["translation_error_deg"]
                                                         <= 2 * r["translation_direction_std_deg"] for r in ok]))
         if ok else None,
+        "median_rotation_error_over_std": median_ratio("rotation_error_deg", "rotation_std_deg"),
+        "median_translation_error_over_std": median_ratio("translation_error_deg", "translation_direction_std_deg"),
+        "median_rotation_error_over_std_independent": median_ratio("rotation_error_deg", "rotation_std_deg_independent"),
+        "median_translation_error_over_std_independent": median_ratio("translation_error_deg",
+                                                                      "translation_direction_std_deg_independent"),
+        "median_correlation_area": float(np.median(column("correlation_area"))) if ok else None,
         "per_pair": rows,
     }
 
@@ -225,10 +268,14 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=50, help="synthetic pairs (default: %(default)s)")
     parser.add_argument("--size", nargs=2, type=int, default=[192, 144], metavar=("W", "H"))
     parser.add_argument("--noise", type=float, default=0.5, help="flow noise sigma at weight one, px")
+    parser.add_argument("--noise-blur-px", type=float, default=1.5,
+                        help="Gaussian smoothing of the correlated cases' noise, px (default: %(default)s)")
     parser.add_argument("--scannet", type=Path, help="the ScanNet sample folder (omitted: no ScanNet part)")
     args = parser.parse_args()
     count, size = (10, tuple(args.size)) if args.quick else (args.pairs, tuple(args.size))
-    report = {"command": "python " + " ".join(sys.argv), "synthetic": run_synthetic(count, size, args.noise)}
+    report = {"command": "python " + " ".join(sys.argv), "synthetic": run_synthetic(count, size, args.noise),
+              "synthetic_correlated": run_synthetic(count, size, args.noise, args.noise_blur_px),
+              "synthetic_correlated_uncorrected": run_synthetic(count, size, args.noise, args.noise_blur_px, radius=0)}
     if args.scannet is not None:
         if not (args.scannet / "pairs_with_gt.txt").is_file():
             raise SystemExit(f"--scannet {args.scannet}: no pairs_with_gt.txt there")

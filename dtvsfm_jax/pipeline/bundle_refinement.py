@@ -133,19 +133,24 @@ def _focal_prior(K_r, K_s, wba: WBAConfig):
     return jnp.exp(initial_log_focals(K_r, K_s, wba.calibration))
 
 
-@partial(solver_jit, static_argnames=("wba", "n_dense"))
+@partial(solver_jit, static_argnames=("wba", "grid_shapes"))
 def _solve_round(T, sites_r, sites_s, site_depth_r, site_depth_s, K_r, K_s, focal_prior, wba: WBAConfig,
-                 n_dense: int):
+                 grid_shapes: tuple[tuple[int, int], tuple[int, int]]):
     """One bundle adjustment from ``T``, ``K_r``, ``K_s`` and the site depths: ``(solution, record, observed pixels)``.
+
+    The first ``H W`` sites of each direction are its pixel grid, of ``grid_shapes``
+    ``((H_r, W_r), (H_s, W_s))`` (the pose covariance is inflated by their residuals'
+    correlation area).
 
     Jitted on its own so that the rounds, whose arguments have the same shapes, share one
     trace (and one lowering) of the solver: tracing the solver takes seconds, and a run
     whose compiled programs come from the persistent cache still traces them.
     """
     solution = solve_wba(T, *sites_r, *sites_s, K_r, K_s, site_depth_r, site_depth_s, focal_prior=focal_prior,
-                         config=wba)
+                         config=wba, grid_shapes=grid_shapes)
     record = RefinementHistory(solution.T, solution.cost_history[-1], solution.status)
-    observed = (sites_r[2][:n_dense] > 0, sites_s[2][:n_dense] > 0)
+    (h_r, w_r), (h_s, w_s) = grid_shapes
+    observed = (sites_r[2][:h_r * w_r] > 0, sites_s[2][:h_s * w_s] > 0)
     return solution, record, observed
 
 
@@ -165,14 +170,13 @@ def first_bundle_adjustment(T_init: jax.Array, forward: DirectionSites, backward
     """
     if depth_start not in DEPTH_STARTS:
         raise ValueError(f"depth_start must be one of {DEPTH_STARTS}, got {depth_start!r}")
-    height, width = forward.weight.shape
     T_init = T_init.astype(forward.flow.dtype)
     sites_r, sites_s = _flat_sites(forward), _flat_sites(backward)
     T_unit = T_init.at[:3, 3].divide(jnp.maximum(jnp.linalg.norm(T_init[:3, 3]), jnp.finfo(T_init.dtype).tiny))
     starts = ("triangulated", "ones") if depth_start == "both" else (depth_start,)
     focal_prior = _focal_prior(K_r, K_s, wba)
     rounds = [_solve_round(T_init, sites_r, sites_s, *_start_depths(start, T_unit, K_r, K_s, sites_r, sites_s),
-                           K_r, K_s, focal_prior, wba, height * width)
+                           K_r, K_s, focal_prior, wba, (forward.weight.shape, backward.weight.shape))
               for start in starts]
     solution, record, (observed_r, observed_s) = rounds[0] if len(rounds) == 1 else _lower_cost(*rounds)
     return FirstAdjustment(solution, record, observed_r, observed_s)
@@ -229,7 +233,7 @@ def refinement_rounds(first: FirstAdjustment, forward: DirectionSites, backward:
         refined_r = (sites_r[0], *refine(T, K_r, K_s, *sites_r, referee_r))
         refined_s = (sites_s[0], *refine(se3_inverse(T), K_s, K_r, *sites_s, referee_s))
         solution, record, observed = _solve_round(T, refined_r, refined_s, site_depth_r, site_depth_s, K_r, K_s,
-                                                  focal_prior, wba, n_dense)
+                                                  focal_prior, wba, (forward.weight.shape, backward.weight.shape))
         return carry_of(solution), (record, last_of(solution), observed)
 
     def carry_of(solution):

@@ -64,7 +64,9 @@ class TwoViewResult:
         rotation from the pose; :func:`~dtvsfm_jax.pipeline.initial_pose.pose_ambiguity_flags`),
         ``wba_status`` (the solver's
         status name), ``parallax_ok``, ``num_correspondences``, ``num_inliers``,
-        ``depth_source``.
+        ``depth_source``, ``residual_correlation_area`` (the factor the pose covariance
+        was inflated by for the residuals' spatial correlation;
+        :mod:`dtvsfm_jax.wba.residual_correlation`).
       failed: True when no pose could be estimated; ``failure_reason`` says why, and the
         pose is then the identity and the depth maps are zero.
       pose_covariance: ``(P, P)`` covariance of the tangent :data:`POSE_TANGENT` at
@@ -160,6 +162,7 @@ def build_result(flow, flags: dict, timings_ms: dict, K_r, K_s, calibration: str
         flags = {**flags, "num_inliers": int(estimate.num_inliers),
                  "wba_status": Status(int(estimate.history.status[-1])).name.lower(),
                  "parallax_ok": bool(estimate.parallax_ok), "covariance_ok": bool(estimate.uncertainty.ok),
+                 "residual_correlation_area": float(estimate.uncertainty.correlation_area),
                  "focal_observed": [bool(b) for b in np.asarray(estimate.focal_observed)]}
     if failure_reason is not None:
         zeros = np.zeros(flow.shape, np.float32)

@@ -62,6 +62,7 @@ from dtvsfm_jax.wba.closed_form import (Direction, ReducedShare, depth_determine
 from dtvsfm_jax.wba.calibration import PRIOR_DOMINATES, focal_columns, initial_log_focals, intrinsics
 from dtvsfm_jax.wba.config import WBAConfig
 from dtvsfm_jax.wba.covariance import PoseUncertainty, pose_uncertainty
+from dtvsfm_jax.wba.residual_correlation import correlation_area, inflate
 from solvers import (ArrowheadSystem, PoseAndExtras, ProblemData, Status, StructuredProblem, Trial, Variables, damp,
                      gauss_newton_system, global_damping, schur_complement, solve, solve_reduced)
 from solvers.lie import se3_inverse
@@ -345,7 +346,8 @@ def _parallax_ok(direction: Direction, min_parallax_px):
 
 
 def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weights_s, K_r, K_s,
-              depth_r_init=None, depth_s_init=None, focal_prior=None, config: WBAConfig = WBAConfig()) -> WBAResult:
+              depth_r_init=None, depth_s_init=None, focal_prior=None, config: WBAConfig = WBAConfig(),
+              grid_shapes=None) -> WBAResult:
     """Two-view weighted bundle adjustment on flat site arrays.
 
     Args:
@@ -362,6 +364,11 @@ def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weigh
         (:mod:`dtvsfm_jax.wba.calibration`; shared: one, two focals: ``(f_r, f_s)``);
         default the start's. Unused where K is known.
       config: :class:`WBAConfig`.
+      grid_shapes: ``((H_r, W_r), (H_s, W_s))`` where each direction's first ``H W``
+        sites are its pixel grid in row-major order (pixel ``(i, j)`` at ``(x, y) = (j,
+        i)``): the covariance is then inflated by their residuals' correlation area
+        (:mod:`dtvsfm_jax.wba.residual_correlation`, ``config.correlation_radius_px``);
+        None (sites anywhere): the covariance of independent residuals.
 
     The dtype is that of ``T_init`` (float32 by default; float64 supported). jit-able,
     vmap-able, differentiable with respect to targets, weights, intrinsics, the focal
@@ -372,11 +379,23 @@ def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weigh
     columns = lambda pixels, targets: tuple(jnp.asarray(a, dtype) for a in  # noqa: E731
                                             (pixels[:, 0], pixels[:, 1], targets[:, 0], targets[:, 1]))
     return _solve_sites(T_init, columns(pixels_r, targets_r), weights_r, columns(pixels_s, targets_s), weights_s,
-                        K_r, K_s, depth_r_init, depth_s_init, focal_prior, config)
+                        K_r, K_s, depth_r_init, depth_s_init, focal_prior, config, grid_shapes)
+
+
+def _grid_residuals(direction: Direction, shape: tuple[int, int]):
+    """``(z (H, W, 2), observed (H, W))``: the weighted residuals ``sqrt(w) r`` of the first ``H W`` sites."""
+    count = shape[0] * shape[1]
+    px, py, qx, qy = (column[:count] for column in direction.sites)
+    pose = se3_inverse(direction.T) if direction.backward else direction.T
+    points = transform_points(pose, backproject(direction.K_a, jnp.stack([px, py], axis=-1), direction.depth[:count]))
+    projected, in_front = project(direction.K_b, points, direction.min_depth)
+    w = jnp.where(in_front, direction.weights[:count], 0.0)
+    z = jnp.sqrt(jnp.maximum(w, 0.0))[:, None] * (jnp.stack([qx, qy], axis=-1) - projected)
+    return z.reshape(*shape, 2), (w > 0).reshape(shape)
 
 
 def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, depth_r_init, depth_s_init,
-                 focal_prior, config: WBAConfig) -> WBAResult:
+                 focal_prior, config: WBAConfig, grid_shapes=None) -> WBAResult:
     """:func:`solve_wba` on sites given as flat ``(px, py, qx, qy)`` columns."""
     dtype = _float_dtype(T_init)
     cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
@@ -407,8 +426,12 @@ def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, d
                                                                      (K_s_hat, K_r_hat, sites_s, solved_s, True)))
     parallax = _parallax_ok(forward, config.min_parallax_px) & ~no_data
     uncertainty = solution_uncertainty(problem, solution.x, data, solution.cost, config)
+    focal_observed = _focal_observed(uncertainty, prior)
+    if grid_shapes is not None and config.correlation_radius_px > 0:
+        fields = [_grid_residuals(direction, shape) for direction, shape in zip((forward, backward), grid_shapes)]
+        uncertainty = inflate(uncertainty, correlation_area(fields, config.correlation_radius_px))
     return WBAResult(T, depth_r, depth_s, solution.cost, solution.cost_history, solution.iterations, solution.status,
-                     parallax, uncertainty, K_r_hat, K_s_hat, _focal_observed(uncertainty, prior),
+                     parallax, uncertainty, K_r_hat, K_s_hat, focal_observed,
                      depth_determined(forward, config.min_site_parallax_px),
                      depth_determined(backward, config.min_site_parallax_px))
 
@@ -419,7 +442,8 @@ def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, de
 
     ``flow_r2s`` ``(H, W, 2)`` and ``flow_s2r`` ``(H_s, W_s, 2)`` in pixels, ``(dx, dy)``;
     ``weight_r`` ``(H, W)``, ``weight_s`` ``(H_s, W_s)`` (mask times confidence). Pixel
-    ``(i, j)`` is the site at ``(x, y) = (j, i)``.
+    ``(i, j)`` is the site at ``(x, y) = (j, i)``. The covariance is inflated by the
+    residuals' correlation area (``grid_shapes`` of :func:`solve_wba`).
     """
     dtype = _float_dtype(T_init)
     (h_r, w_r), (h_s, w_s) = flow_r2s.shape[:2], flow_s2r.shape[:2]
@@ -433,5 +457,6 @@ def solve_wba_dense(T_init, flow_r2s, flow_s2r, weight_r, weight_s, K_r, K_s, de
     result = _solve_sites(T_init, columns(flow_r2s), jnp.reshape(weight_r, (-1,)), columns(flow_s2r),
                           jnp.reshape(weight_s, (-1,)), K_r, K_s,
                           None if depth_r_init is None else jnp.reshape(depth_r_init, (-1,)),
-                          None if depth_s_init is None else jnp.reshape(depth_s_init, (-1,)), focal_prior, config)
+                          None if depth_s_init is None else jnp.reshape(depth_s_init, (-1,)), focal_prior, config,
+                          ((h_r, w_r), (h_s, w_s)))
     return result._replace(depth_r=result.depth_r.reshape(h_r, w_r), depth_s=result.depth_s.reshape(h_s, w_s))

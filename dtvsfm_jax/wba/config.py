@@ -38,6 +38,10 @@ class WBAConfig:
         (:mod:`dtvsfm_jax.wba.calibration`).
       focal_prior_weight: strength of the weak focal prior, per unit of total weight
         (:mod:`dtvsfm_jax.wba.calibration`); unused where K is known.
+      correlation_radius_px: the largest lag (pixels, each axis) over which the
+        residuals' correlation area is summed where the sites are a pixel grid
+        (:mod:`dtvsfm_jax.wba.residual_correlation`); 0 keeps the covariance of
+        independent residuals.
     """
 
     solver: LevenbergMarquardt = WBA_SOLVER
@@ -49,6 +53,7 @@ class WBAConfig:
     min_site_parallax_px: float = 1.0
     calibration: str = "known"
     focal_prior_weight: float = 1e-4
+    correlation_radius_px: int = 16
 
     def __post_init__(self):
         if self.jacobian not in ("closed_form", "autodiff"):
@@ -59,3 +64,6 @@ class WBAConfig:
             raise ValueError(f"WBAConfig.min_site_parallax_px must be non-negative, got {self.min_site_parallax_px}")
         if not self.focal_prior_weight > 0:
             raise ValueError(f"WBAConfig.focal_prior_weight must be positive, got {self.focal_prior_weight}")
+        if not (isinstance(self.correlation_radius_px, int) and self.correlation_radius_px >= 0):
+            raise ValueError(f"WBAConfig.correlation_radius_px must be a non-negative integer, "
+                             f"got {self.correlation_radius_px!r}")

@@ -46,6 +46,11 @@ the estimated and the true direction); ``direction_covariance`` is ``Cov_dir`` i
 length). ``ok`` is False where there are no more sites than parameters, or ``S`` is not
 positive definite (Cholesky not finite), or the cost is not finite; the arrays are then
 zero. Nothing here carries a gradient.
+
+Correlated residuals. Where the sites are a pixel grid, :func:`dtvsfm_jax.wba.solve_wba`
+(``grid_shapes``) and :func:`~dtvsfm_jax.wba.solve_wba_dense` scale this covariance by
+the residuals' correlation area (:mod:`dtvsfm_jax.wba.residual_correlation`), which the
+independence model takes for 1; ``correlation_area`` records the factor.
 """
 
 from __future__ import annotations
@@ -69,6 +74,8 @@ class PoseUncertainty(NamedTuple):
     direction_covariance: jax.Array  # (3, 3) Cov_dir, rank 2 (the tangent plane of the unit sphere at t)
     log_focal_std: jax.Array  # (k,)
     ok: jax.Array  # bool
+    #: The residuals' correlation area the covariance was inflated by (1: independent; dtvsfm_jax.wba.residual_correlation).
+    correlation_area: jax.Array
 
 
 def _inverse_spd(S: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -109,4 +116,5 @@ def pose_uncertainty(S: jax.Array, data_cost: jax.Array, num_sites: jax.Array, T
         covariance=covariance, residual_variance=jnp.where(ok, variance, 0.0),
         rotation_std_deg=degrees(jnp.trace(covariance[3:6, 3:6])),
         translation_direction_std_deg=degrees(jnp.trace(cov_dir)), direction_covariance=cov_dir,
-        log_focal_std=jnp.sqrt(jnp.maximum(jnp.diagonal(covariance)[POSE_DIM:], 0.0)), ok=ok)
+        log_focal_std=jnp.sqrt(jnp.maximum(jnp.diagonal(covariance)[POSE_DIM:], 0.0)), ok=ok,
+        correlation_area=jnp.ones((), dtype))
