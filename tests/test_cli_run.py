@@ -13,6 +13,7 @@ from dtvsfm_jax.cli.pipeline_options import add_pipeline_arguments, config_from_
 from dtvsfm_jax.data.images import write_image
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.errors import InputError
+import dtvsfm_jax.pipeline.initial_pose as initial_pose
 import dtvsfm_jax.pipeline.two_view as two_view
 from dtvsfm_jax.pipeline import PipelineConfig
 from dtvsfm_jax.pipeline.config import JAX_RANSAC
@@ -97,7 +98,18 @@ def test_run_without_intrinsics_estimates_one_focal_and_writes_K(tmp_path, capsy
     depth = np.load(out / "depth_r.npy")
     v, u = np.nonzero(depth > 0)
     np.testing.assert_allclose(vertices["x"], (u - K_r[0, 2]) / K_r[0, 0] * depth[v, u], rtol=1e-4, atol=1e-6)
-    assert "estimated K_r" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "estimated K_r" in captured.out and "do not determine" not in captured.err
+    assert summary["flags"]["focal_profile_determined"]
+    # a flat profile: the same estimate, and a warning that the focal length is a guess
+    search = initial_pose.search_focal
+    monkeypatch.setattr(initial_pose, "search_focal", lambda *args, **kwargs: dataclasses.replace(
+        search(*args, **kwargs), contrast=0.02, determined=False))
+    assert main(["run", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(tmp_path / "flat"),
+                 "--refinement-iterations", "0"]) == 0
+    assert "do not determine the focal length (focal search profile contrast 0.020" in capsys.readouterr().err
+    flat = json.loads((tmp_path / "flat" / "pose.json").read_text())
+    assert flat["flags"]["focal_profile_determined"] is False and flat["focal_r"] == summary["focal_r"]
 
 
 @pytest.mark.parametrize("arguments, message", [

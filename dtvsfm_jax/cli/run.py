@@ -7,7 +7,9 @@ are scaled accordingly, and a note says so. Without ``--intrinsics`` the calibra
 defaults to "shared_focal": one focal length for both images is estimated (started from
 the focal search over the correspondences, :mod:`dtvsfm_jax.pipeline.initial_pose`, or
 from ``--focal-prior``), with the principal point at the image centre, and ``pose.json``
-gives the estimated ``K_r`` and ``K_s`` (of the images as processed, after any resizing). Exit status: 0 on success, 1 when the pair yields no pose
+gives the estimated ``K_r`` and ``K_s`` (of the images as processed, after any resizing);
+a warning says so where the focal search's profile does not determine the focal length
+(:mod:`dtvsfm_jax.pose.focal_search`). Exit status: 0 on success, 1 when the pair yields no pose
 (``pose.json`` then carries ``failed`` and ``failure_reason``), 2 on bad input.
 """
 
@@ -24,6 +26,7 @@ from dtvsfm_jax.data.images import read_image
 from dtvsfm_jax.data.pairs_file import resize_with_intrinsics
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pipeline import TwoViewSfM
+from dtvsfm_jax.pose.focal_search import MIN_CONTRAST
 from dtvsfm_jax.result_writer import write_result
 from dtvsfm_jax.validation import check_intrinsics
 
@@ -58,6 +61,11 @@ def run_pair(args, image_r, image_s, K_r, K_s, notes: list[str], extra_json=None
               f"{result.flags['pose_rival_rotation_deg']:.1f} deg of rotation away, fits the correspondences at "
               f"{result.flags['pose_rival_cost_ratio']:.3f} times this pose's MSAC cost "
               "(pose.json flags: pose_ambiguous)", file=sys.stderr)
+    if result.flags.get("focal_profile_determined") is False:
+        print(f"dtvsfm: warning: the images do not determine the focal length (focal search profile contrast "
+              f"{result.flags['focal_profile_contrast']:.3f}, below {MIN_CONTRAST}, or no minimum in the searched "
+              "range): the estimated K is a guess; give --focal-prior or --intrinsics where known "
+              "(pose.json flags: focal_profile_determined)", file=sys.stderr)
     np.set_printoptions(precision=5, suppress=True)
     print(f"T_0to1 (||t|| = 1):\n{result.T_0to1}")
     if result.calibration != "known":
