@@ -21,10 +21,13 @@ pixel grid of each direction, from the residuals at the solution:
   clipped to ``[1, (2 radius + 1)^2]``.
 
 The window makes ``A`` a lower bound where the errors are correlated farther than
-``radius``; for independent residuals its estimation noise is about
-``(2 radius + 1) / sqrt(n)`` for ``n`` observed pixels (0.07 at radius 16 and 640x480
-fully observed). :func:`inflate` scales the covariance by ``A`` (standard deviations by
-``sqrt(A)``); ``sigma^2`` stays the variance of one residual.
+``radius``. The estimate's noise grows with the window and shrinks with the image: for
+independent residuals about ``(2 radius + 1) / sqrt(n)`` for ``n`` observed pixels (at
+radius 16, eight fields of white noise gave 1.06 +- 0.04 at 640x480 and 1.07 +- 0.13 at
+192x144); for correlated ones more (a 64x48 field of noise smoothed by 1.5 px, true area
+28, gave 1 to 48 at radius 16 and 22 to 34 at radius 6). :func:`inflate` scales the
+covariance by ``A`` (standard deviations by ``sqrt(A)``); ``sigma^2`` stays the variance
+of one residual.
 """
 
 from __future__ import annotations
