@@ -50,6 +50,8 @@ def test_eval_pairs_writes_the_issue_keys_and_prints_the_table(evaluated):
     assert summary["n_pairs"] == 3 and summary["n_failed"] == 1
     # The synthetic pairs are scenes in depth: their poses have no close rival; the failed pair has no flag.
     assert [p["pose_ambiguous"] for p in summary["per_pair"]] == [False, False, None] and summary["n_ambiguous"] == 0
+    areas = [p["residual_correlation_area"] for p in summary["per_pair"]]
+    assert areas[2] is None and all(area >= 1.0 for area in areas[:2])  # the covariance's inflation, per pair
     assert summary["config"]["refinement"]["iterations"] == 0 and summary["command"].startswith("dtvsfm")
     assert [(p["name0"], p["name1"]) for p in summary["per_pair"]] == [(r.name0, r.name1) for r in evaluated["records"]]
     table = evaluated["stdout"]

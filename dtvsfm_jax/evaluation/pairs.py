@@ -25,8 +25,9 @@ depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estima
 ``time_ms``, ``failed``, ``failure_reason``, the estimator's predicted ``rotation_std_deg`` and
 ``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`), the focal lengths of
 the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
-calibration is unknown), ``pose_ambiguous`` and ``pose_rival_cost_ratio`` (the estimate's
-flags of those names), null where the estimator gives none, and, with ground-truth depth, ``depth``.
+calibration is unknown), ``pose_ambiguous``, ``pose_rival_cost_ratio``,
+``focal_profile_determined`` and ``residual_correlation_area`` (the estimate's flags of
+those names), null where the estimator gives none, and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -68,6 +69,8 @@ class PairOutcome:
     focal_s: float | None = None
     pose_ambiguous: bool | None = None
     pose_rival_cost_ratio: float | None = None
+    focal_profile_determined: bool | None = None
+    residual_correlation_area: float | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
@@ -76,7 +79,9 @@ class PairOutcome:
                  "failure_reason": self.failure_reason, "rotation_std_deg": self.rotation_std_deg,
                  "translation_direction_std_deg": self.translation_direction_std_deg, "focal_r": self.focal_r,
                  "focal_s": self.focal_s, "pose_ambiguous": self.pose_ambiguous,
-                 "pose_rival_cost_ratio": self.pose_rival_cost_ratio}
+                 "pose_rival_cost_ratio": self.pose_rival_cost_ratio,
+                 "focal_profile_determined": self.focal_profile_determined,
+                 "residual_correlation_area": self.residual_correlation_area}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -149,7 +154,9 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        translation_direction_std_deg=getattr(estimate, "translation_direction_std_deg", None),
                        focal_r=_focal(getattr(estimate, "K_r", None)), focal_s=_focal(getattr(estimate, "K_s", None)),
                        pose_ambiguous=flags.get("pose_ambiguous"),
-                       pose_rival_cost_ratio=flags.get("pose_rival_cost_ratio"))
+                       pose_rival_cost_ratio=flags.get("pose_rival_cost_ratio"),
+                       focal_profile_determined=flags.get("focal_profile_determined"),
+                       residual_correlation_area=flags.get("residual_correlation_area"))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],
