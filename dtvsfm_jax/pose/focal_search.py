@@ -37,9 +37,10 @@ and to ``f / CONTRAST_RATIO`` (20% either way; the profile linearly interpolated
 ``log f``, clamped at the grid's ends), and the search counts the focal length as
 ``determined`` where the minimum is bracketed and the contrast is at least
 :data:`MIN_CONTRAST`. A rise of 10% is one no flat profile reached on the ScanNet sample's
-640x480 classical flow, where every matched pair's contrast was either at least 0.25 or
-at most 0.05 (``benchmarks/self_calibration.py``): the flat profiles' focal lengths were
-28 to 73% off, the sharp ones' 2 to 22%. The bundle adjustment's own test of the focal
+640x480 classical flow, where every bracketed profile's contrast was either at least 0.25
+or at most 0.05 (``benchmarks/self_calibration.py``): the three flat ones' focal lengths
+were 28 to 73% off, the four sharp ones' 2 to 22% (of the two pairs with no bracketed
+minimum, one ended 34% off, the other 1.4%). The bundle adjustment's own test of the focal
 (``WBAResult.focal_observed``: the prior's share of its information) does not see a flat
 profile: it takes the flow's errors for independent per-pixel noise, while the errors of a
 dense flow are correlated over whole regions. On those pairs, bundle adjustments started

@@ -110,13 +110,14 @@ class WBAPrior(NamedTuple):
 
 
 def _site_residual(pose, depth, site, K_a, K_b, min_depth):
-    """``q - pi_b(T_ab Z K_a^{-1} [p; 1])``, zero for points behind camera b.
+    """``(q - pi_b(T_ab Z K_a^{-1} [p; 1]), in_front)``, the residual zero for points behind camera b.
 
-    ``site = (px, py, qx, qy)``: pixel and flow target, scalars.
+    ``site = (px, py, qx, qy)``: pixel and flow target, scalars or ``(N,)`` columns (with
+    ``depth`` alike): the residual is ``(2,)`` or ``(N, 2)``.
     """
-    pixel, target = jnp.stack(site[:2]), jnp.stack(site[2:])
+    pixel, target = jnp.stack(site[:2], axis=-1), jnp.stack(site[2:], axis=-1)
     projected, in_front = project(K_b, transform_points(pose, backproject(K_a, pixel, depth)), min_depth)
-    return jnp.where(in_front, target - projected, jnp.zeros_like(target))
+    return jnp.where(in_front[..., None], target - projected, jnp.zeros_like(target)), in_front
 
 
 def _direction_intrinsics(globals_: PoseAndExtras, shared, backward: bool, calibration: str):
@@ -132,7 +133,7 @@ def _residual(globals_, depth, site, shared, backward: bool, config: WBAConfig):
     """The residual of one site of the forward (reference sites) or backward (source sites) direction."""
     pose = se3_inverse(globals_.pose) if backward else globals_.pose
     K_a, K_b = _direction_intrinsics(globals_, shared, backward, config.calibration)
-    return _site_residual(pose, depth, site, K_a, K_b, config.min_depth)
+    return _site_residual(pose, depth, site, K_a, K_b, config.min_depth)[0]
 
 
 def _prior_residual(globals_: PoseAndExtras, prior: WBAPrior):
@@ -385,13 +386,11 @@ def solve_wba(T_init, pixels_r, targets_r, weights_r, pixels_s, targets_s, weigh
 def _grid_residuals(direction: Direction, shape: tuple[int, int]):
     """``(z (H, W, 2), observed (H, W))``: the weighted residuals ``sqrt(w) r`` of the first ``H W`` sites."""
     count = shape[0] * shape[1]
-    px, py, qx, qy = (column[:count] for column in direction.sites)
     pose = se3_inverse(direction.T) if direction.backward else direction.T
-    points = transform_points(pose, backproject(direction.K_a, jnp.stack([px, py], axis=-1), direction.depth[:count]))
-    projected, in_front = project(direction.K_b, points, direction.min_depth)
+    residual, in_front = _site_residual(pose, direction.depth[:count], tuple(c[:count] for c in direction.sites),
+                                        direction.K_a, direction.K_b, direction.min_depth)
     w = jnp.where(in_front, direction.weights[:count], 0.0)
-    z = jnp.sqrt(jnp.maximum(w, 0.0))[:, None] * (jnp.stack([qx, qy], axis=-1) - projected)
-    return z.reshape(*shape, 2), (w > 0).reshape(shape)
+    return (jnp.sqrt(w)[:, None] * residual).reshape(*shape, 2), (w > 0).reshape(shape)
 
 
 def _solve_sites(T_init, columns_r, weights_r, columns_s, weights_s, K_r, K_s, depth_r_init, depth_s_init,
