@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dtvsfm_jax.wba import WBAConfig
 from dtvsfm_jax.wba.covariance import pose_uncertainty
 from dtvsfm_jax.wba.residual_correlation import correlation_area, inflate
 
@@ -70,3 +71,10 @@ def test_inflate_scales_the_covariances_by_the_area_and_the_stds_by_its_root():
         np.testing.assert_allclose(getattr(inflated, name), 3.0 * getattr(plain, name), rtol=1e-6)
     assert float(inflated.residual_variance) == float(plain.residual_variance)
     assert float(inflated.correlation_area) == 9.0
+
+
+def test_the_radius_must_be_a_non_negative_integer():
+    for radius in (-1, 1.5):
+        with pytest.raises(ValueError, match="correlation_radius_px must be a non-negative integer"):
+            WBAConfig(correlation_radius_px=radius)
+    assert WBAConfig(correlation_radius_px=0).correlation_radius_px == 0
