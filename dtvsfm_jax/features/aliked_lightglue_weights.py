@@ -12,10 +12,11 @@ by :mod:`dtvsfm_jax.checkpoints.torch_file`. The maps:
   ``sf_conv`` a dense kernel ``(I, O)``. The ``num_batches_tracked`` counters are unused.
 * LightGlue: linear weights ``(O, I)`` become dense kernels ``(I, O)``, layer norms'
   weights ``scale``; ``transformers.i.self_attn`` / ``cross_attn`` are ``self_attn_i`` /
-  ``cross_attn_i``, ``ffn.0 / 1 / 3`` are ``ffn_0 / 1 / 3`` of their ``ffn``. Only the
-  last layer's assignment head is used; the other layers' heads and the token
-  confidences serve the reference's early stopping and pruning, which the port does not
-  do (:mod:`.lightglue_network`).
+  ``cross_attn_i``, ``ffn.0 / 1 / 3`` are ``ffn_0 / 1 / 3`` of their ``ffn``,
+  ``log_assignment.i`` is ``log_assignment_i`` and ``token_confidence.i.token.0`` is
+  ``token_confidence_i/token``. Every tensor of the file is used: the heads of the
+  layers before the last and the token confidences serve the adaptive depth and width
+  (:mod:`.lightglue_adaptive`).
 
 Converted variables are cached (:func:`dtvsfm_jax.checkpoints.converted_weights.cached_conversion`).
 """
@@ -113,9 +114,11 @@ def lightglue_name_map() -> dict[str, tuple[str, ...]]:
         for name in ("to_qk", "to_v", "to_out"):
             _linear(mapping, f"{cross_attn}.{name}", (f"cross_attn_{layer}", name))
         feed_forward(cross_attn, (f"cross_attn_{layer}",))
-    last = LAYERS - 1
-    for name in ("final_proj", "matchability"):
-        _linear(mapping, f"log_assignment.{last}.{name}", (f"log_assignment_{last}", name))
+    for layer in range(LAYERS):
+        for name in ("final_proj", "matchability"):
+            _linear(mapping, f"log_assignment.{layer}.{name}", (f"log_assignment_{layer}", name))
+    for layer in range(LAYERS - 1):
+        _linear(mapping, f"token_confidence.{layer}.token.0", (f"token_confidence_{layer}", "token"))
     return mapping
 
 
@@ -127,11 +130,6 @@ def _aliked_layout(name: str, array: np.ndarray) -> np.ndarray:
 
 def _lightglue_layout(name: str, array: np.ndarray) -> np.ndarray:
     return array.T if array.ndim == 2 else array
-
-
-def _lightglue_unused(name: str) -> bool:
-    return name.startswith("token_confidence.") or (name.startswith("log_assignment.")
-                                                    and not name.startswith(f"log_assignment.{LAYERS - 1}."))
 
 
 def convert_aliked(state: dict[str, np.ndarray]) -> dict:
@@ -148,9 +146,8 @@ def convert_lightglue(state: dict[str, np.ndarray]) -> dict:
     """LightGlue's Flax variables of an ``aliked_lightglue`` state dict (InputError otherwise)."""
     points, descriptors, size = np.zeros((2, 2), np.float32), np.zeros((2, 128), np.float32), np.ones(2, np.float32)
     expected = jax.eval_shape(lambda: LightGlue().init(jax.random.key(0), points, descriptors, size,
-                                                       points, descriptors, size))
-    return fill_variables(state, lightglue_name_map(), expected, _lightglue_layout, "LightGlue (ALIKED)",
-                          unused=_lightglue_unused)
+                                                       method=LightGlue.every_variable))
+    return fill_variables(state, lightglue_name_map(), expected, _lightglue_layout, "LightGlue (ALIKED)")
 
 
 def load_aliked_lightglue_variables(aliked: str | os.PathLike | None = None,
@@ -162,6 +159,6 @@ def load_aliked_lightglue_variables(aliked: str | os.PathLike | None = None,
     lightglue_path = Path(lightglue) if lightglue is not None else package_file(
         WEIGHTS_PACKAGE, LIGHTGLUE_FILE, INSTALL_COMMAND, "LightGlue weights")
     extractor = cached_conversion(aliked_path, "aliked-n16", lambda p: convert_aliked(read_torch_state_dict(p)), cache)
-    matcher = cached_conversion(lightglue_path, "aliked-lightglue",
+    matcher = cached_conversion(lightglue_path, "aliked-lightglue-every-head",
                                 lambda p: convert_lightglue(read_torch_state_dict(p)), cache)
     return AlikedLightGlueVariables(extractor["network"], extractor["descriptor_head"], matcher)

@@ -1,9 +1,13 @@
 """LightGlue (Lindenberger, Sarlin, Pollefeys, ICCV 2023) for ALIKED features, as a Flax (linen) module.
 
 Inputs: keypoints ``(M, 2)`` / ``(N, 2)`` in pixels and ALIKED descriptors ``(M, 128)`` /
-``(N, 128)`` of two images, and each image's size ``(W, H)``. Steps, as the reference
-``LightGlue._forward`` with early stopping and point pruning off (every layer runs on
-every keypoint, so shapes are static):
+``(N, 128)`` of two images, and each image's size ``(W, H)``. :class:`LightGlue` runs the
+steps below as the reference ``LightGlue._forward`` with early stopping and point pruning
+off (every layer on every keypoint, so shapes are static); the reference's adaptive depth
+and width, which need the per-layer confidences and heads of
+:meth:`LightGlue.every_variable`, are in :mod:`.lightglue_adaptive`. The attention blocks
+and the assignment take optional masks of valid keypoints (padding), so that a padded set
+gives the unpadded result on its valid entries.
 
 1. Keypoints normalised per image, ``(p - (W, H) / 2) / (max(W, H) / 2)``; descriptors
    projected to ``d = 256`` (``input_proj``).
@@ -22,6 +26,8 @@ every keypoint, so shapes are static):
 4. Assignment (the last layer's head): ``s = f_0 f_1^T / sqrt(d)`` with ``f = W x``
    (``final_proj``), matchability ``z = w^T x + b``; log scores
    ``log softmax_rows(s) + log softmax_columns(s) + log sigmoid(z_0) + log sigmoid(z_1)^T``.
+   Every layer has such a head; layers 0 to 7 also have a token confidence
+   ``sigmoid(w^T x + b)`` (:class:`TokenConfidence`), both used by the adaptive path only.
 5. Matches (:func:`mutual_matches`): ``i`` and ``j`` match where each is the other's
    best entry and ``exp(score) > 0.1``.
 
@@ -63,6 +69,13 @@ def _rotary(x: jax.Array, encoding: tuple[jax.Array, jax.Array]) -> jax.Array:
     return x * cosines + _rotate_pairs(x) * sines
 
 
+def _masked(logits: jax.Array, valid: jax.Array | None, axis: int) -> jax.Array:
+    """``logits`` with the entries of invalid keypoints along ``axis`` (``-1`` or ``-2``) at ``-inf``."""
+    if valid is None:
+        return logits
+    return jnp.where(valid[:, None] if axis == -2 else valid, logits, -jnp.inf)
+
+
 class FeedForward(nn.Module):
     """``linear(2d -> 2d)``, layer norm, GELU (erf), ``linear(2d -> d)`` of ``[x, message]``."""
 
@@ -77,11 +90,12 @@ class SelfBlock(nn.Module):
     """Self-attention with rotary encoding, then the feed-forward update (step 3)."""
 
     @nn.compact
-    def __call__(self, x: jax.Array, encoding: tuple[jax.Array, jax.Array]) -> jax.Array:
+    def __call__(self, x: jax.Array, encoding: tuple[jax.Array, jax.Array], valid: jax.Array | None = None) -> jax.Array:
         qkv = nn.Dense(3 * DESCRIPTOR_DIM, name="Wqkv")(x).reshape(x.shape[0], HEADS, HEAD_DIM, 3)
         q, k, v = (jnp.moveaxis(qkv[..., index], 1, 0) for index in range(3))  # (heads, K, 64)
         q, k = _rotary(q, encoding), _rotary(k, encoding)
-        attention = jax.nn.softmax(jnp.einsum("hid,hjd->hij", q, k) / math.sqrt(HEAD_DIM), axis=-1)
+        logits = _masked(jnp.einsum("hid,hjd->hij", q, k) / math.sqrt(HEAD_DIM), valid, -1)
+        attention = jax.nn.softmax(logits, axis=-1)
         context = jnp.einsum("hij,hjd->ihd", attention, v).reshape(x.shape[0], DESCRIPTOR_DIM)
         return x + FeedForward(name="ffn")(x, nn.Dense(DESCRIPTOR_DIM, name="out_proj")(context))
 
@@ -90,7 +104,8 @@ class CrossBlock(nn.Module):
     """Bidirectional cross-attention with shared query/key projections (step 3)."""
 
     @nn.compact
-    def __call__(self, x0: jax.Array, x1: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, x0: jax.Array, x1: jax.Array, valid0: jax.Array | None = None,
+                 valid1: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
         to_qk, to_v = nn.Dense(DESCRIPTOR_DIM, name="to_qk"), nn.Dense(DESCRIPTOR_DIM, name="to_v")
         to_out, ffn = nn.Dense(DESCRIPTOR_DIM, name="to_out"), FeedForward(name="ffn")
 
@@ -101,44 +116,89 @@ class CrossBlock(nn.Module):
         qk0, qk1 = heads(to_qk(x0)) * scale, heads(to_qk(x1)) * scale
         v0, v1 = heads(to_v(x0)), heads(to_v(x1))
         similarity = jnp.einsum("hid,hjd->hij", qk0, qk1)
-        m0 = jnp.einsum("hij,hjd->ihd", jax.nn.softmax(similarity, axis=-1), v1).reshape(x0.shape[0], -1)
-        m1 = jnp.einsum("hji,hjd->ihd", jax.nn.softmax(similarity, axis=-2), v0).reshape(x1.shape[0], -1)
+        to_0 = jax.nn.softmax(_masked(similarity, valid1, -1), axis=-1)
+        to_1 = jax.nn.softmax(_masked(similarity, valid0, -2), axis=-2)
+        m0 = jnp.einsum("hij,hjd->ihd", to_0, v1).reshape(x0.shape[0], -1)
+        m1 = jnp.einsum("hji,hjd->ihd", to_1, v0).reshape(x1.shape[0], -1)
         return x0 + ffn(x0, to_out(m0)), x1 + ffn(x1, to_out(m1))
 
 
 class MatchAssignment(nn.Module):
-    """The log assignment scores ``(M, N)`` and the matchability logits (step 4)."""
+    """The log assignment scores ``(M, N)`` and the matchability logits (step 4).
+
+    With masks, the softmaxes run over valid keypoints only and every entry of an invalid
+    row or column is ``-inf``.
+    """
+
+    def setup(self):
+        self.final_proj = nn.Dense(DESCRIPTOR_DIM)
+        self.matchability = nn.Dense(1)
+
+    def __call__(self, x0: jax.Array, x1: jax.Array, valid0: jax.Array | None = None,
+                 valid1: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
+        scale = DESCRIPTOR_DIM ** -0.25
+        similarity = (self.final_proj(x0) * scale) @ (self.final_proj(x1) * scale).T
+        z0, z1 = self.matchability(x0)[:, 0], self.matchability(x1)[:, 0]
+        scores = (jax.nn.log_softmax(_masked(similarity, valid1, -1), axis=1)
+                  + jax.nn.log_softmax(_masked(similarity, valid0, -2), axis=0)
+                  + jax.nn.log_sigmoid(z0)[:, None] + jax.nn.log_sigmoid(z1)[None, :])
+        if valid0 is not None:
+            scores = jnp.where(valid0[:, None] & valid1[None, :], scores, -jnp.inf)
+        return scores, z0, z1
+
+    def matchable(self, x: jax.Array) -> jax.Array:
+        """``sigmoid(z)`` per keypoint ``(K,)``: the probability that it has a match (the reference's ``get_matchability``)."""
+        return jax.nn.sigmoid(self.matchability(x)[:, 0])
+
+
+class TokenConfidence(nn.Module):
+    """``sigmoid(w^T x + b)`` per keypoint ``(K,)``: how settled its state is after a layer (adaptive path)."""
 
     @nn.compact
-    def __call__(self, x0: jax.Array, x1: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        final_proj, matchability = nn.Dense(DESCRIPTOR_DIM, name="final_proj"), nn.Dense(1, name="matchability")
-        scale = DESCRIPTOR_DIM ** -0.25
-        similarity = (final_proj(x0) * scale) @ (final_proj(x1) * scale).T
-        z0, z1 = matchability(x0)[:, 0], matchability(x1)[:, 0]
-        scores = (jax.nn.log_softmax(similarity, axis=1) + jax.nn.log_softmax(similarity, axis=0)
-                  + jax.nn.log_sigmoid(z0)[:, None] + jax.nn.log_sigmoid(z1)[None, :])
-        return scores, z0, z1
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return jax.nn.sigmoid(nn.Dense(1, name="token")(x)[:, 0])
 
 
 class LightGlue(nn.Module):
-    """``(keypoints0, descriptors0, size0, keypoints1, descriptors1, size1) -> log scores (M, N)`` (module docstring)."""
+    """``(keypoints0, descriptors0, size0, keypoints1, descriptors1, size1) -> log scores (M, N)`` (module docstring).
 
-    @nn.compact
+    Submodules ``input_proj``, ``posenc``, ``self_attn_i``, ``cross_attn_i``,
+    ``log_assignment_i`` (``i < LAYERS``) and ``token_confidence_i`` (``i < LAYERS - 1``).
+    """
+
+    def setup(self):
+        self.input_proj = nn.Dense(DESCRIPTOR_DIM)
+        self.posenc = nn.Dense(HEAD_DIM // 2, use_bias=False)
+        self.self_attn = [SelfBlock() for _ in range(LAYERS)]
+        self.cross_attn = [CrossBlock() for _ in range(LAYERS)]
+        self.log_assignment = [MatchAssignment() for _ in range(LAYERS)]
+        self.token_confidence = [TokenConfidence() for _ in range(LAYERS - 1)]
+
+    def encode(self, points: jax.Array, descriptors: jax.Array, size: jax.Array):
+        """``(x (K, 256), (cos, sin) (K, 64) each)``: projected descriptors and rotary encoding (steps 1-2)."""
+        phase = self.posenc(normalise_keypoints(points, size))
+        return self.input_proj(descriptors), (jnp.repeat(jnp.cos(phase), 2, axis=-1),
+                                              jnp.repeat(jnp.sin(phase), 2, axis=-1))
+
     def __call__(self, points0, descriptors0, size0, points1, descriptors1, size1) -> jax.Array:
-        input_proj = nn.Dense(DESCRIPTOR_DIM, name="input_proj")
-        frequencies = nn.Dense(HEAD_DIM // 2, use_bias=False, name="posenc")
-
-        def encoding(points, size):
-            phase = frequencies(normalise_keypoints(points, size))
-            return jnp.repeat(jnp.cos(phase), 2, axis=-1), jnp.repeat(jnp.sin(phase), 2, axis=-1)
-
-        x0, x1 = input_proj(descriptors0), input_proj(descriptors1)
-        encoding0, encoding1 = encoding(points0, size0), encoding(points1, size1)
+        x0, encoding0 = self.encode(points0, descriptors0, size0)
+        x1, encoding1 = self.encode(points1, descriptors1, size1)
         for layer in range(LAYERS):
-            self_block = SelfBlock(name=f"self_attn_{layer}")
-            x0, x1 = CrossBlock(name=f"cross_attn_{layer}")(self_block(x0, encoding0), self_block(x1, encoding1))
-        scores, _, _ = MatchAssignment(name=f"log_assignment_{LAYERS - 1}")(x0, x1)
+            x0, x1 = self.cross_attn[layer](self.self_attn[layer](x0, encoding0), self.self_attn[layer](x1, encoding1))
+        scores, _, _ = self.log_assignment[LAYERS - 1](x0, x1)
         return scores
+
+    def every_variable(self, points, descriptors, size):
+        """Calls every submodule once on one image's keypoints, so that ``init`` with this method
+        creates every variable of the checkpoint, the adaptive path's heads included."""
+        x, encoding = self.encode(points, descriptors, size)
+        outputs = []
+        for layer in range(LAYERS):
+            x, _ = self.cross_attn[layer](self.self_attn[layer](x, encoding), x)
+            outputs.append(self.log_assignment[layer](x, x)[0])
+            if layer < LAYERS - 1:
+                outputs.append(self.token_confidence[layer](x))
+        return outputs
 
 
 def mutual_matches(scores: jax.Array, threshold: float = MATCH_THRESHOLD) -> tuple[jax.Array, jax.Array, jax.Array]:
