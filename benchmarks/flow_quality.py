@@ -6,6 +6,8 @@ Usage::
 
 ``classical_asift_seeds`` is the classical backend with ``learned_seeds=False``: its seeds
 from ASIFT matches alone, without the ALIKED + LightGlue matches of the default.
+``classical_static_lightglue`` is the classical backend with ``learned_adaptive=False``:
+LightGlue without early stopping and point pruning, all nine layers on every keypoint.
 
 Synthetic (held-out seeds ``HELD_OUT_SEED_START + i``, disjoint from the flow training
 and validation seeds; scene size as in the flow training configuration unless
@@ -164,9 +166,11 @@ def load_scannet(directory: Path, count: int):
 
 
 def build_backend(name: str):
-    """A registered backend by name, or ``classical_asift_seeds`` (module docstring)."""
+    """A registered backend by name, or ``classical_asift_seeds`` / ``classical_static_lightglue`` (module docstring)."""
     if name == "classical_asift_seeds":
         return make_flow_backend("classical", config=ClassicalFlowConfig(learned_seeds=False))
+    if name == "classical_static_lightglue":
+        return make_flow_backend("classical", config=ClassicalFlowConfig(learned_adaptive=False))
     return make_flow_backend(name)
 
 

@@ -45,8 +45,11 @@ from dtvsfm_jax.features.lightglue_network import (LAYERS, CrossBlock, LightGlue
 STOP_FRACTION = 0.95
 #: Prune a confident keypoint whose matchability is at most this (``1 - width_confidence``).
 PRUNE_MATCHABILITY = 0.01
-#: The padded set sizes; larger sets are padded to a multiple of the last.
-BUCKETS = (32, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048)
+#: The padded set sizes; larger sets are padded to a multiple of the last. Coarse, because
+#: a new pair of sizes costs a compilation (0.6 to 1.1 s for a layer's program on this
+#: 2-core CPU, against 0.2 s to run it at 2048 keypoints each): most sets of a 640x480
+#: ScanNet pair keep more than 1536 of their 2048 keypoints until LightGlue stops.
+BUCKETS = (128, 256, 512, 1024, 1536, 2048)
 
 
 def confidence_threshold(layer: int) -> float:

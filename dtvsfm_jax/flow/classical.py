@@ -87,6 +87,9 @@ class ClassicalFlowConfig:
         56.9 (5 failed) with these defaults and 27.9 / 40.6 / 47.0 (6 failed) with
         ``--no-learned-seeds``; a development run with 1024 keypoints gave 26.2 / 39.7 /
         50.2 (6 failed).
+      learned_adaptive: LightGlue with the reference's early stopping and point pruning
+        (:mod:`dtvsfm_jax.features.lightglue_adaptive`), or all nine layers on every
+        keypoint (False).
       min_dense_support: smallest mean confidence, in each direction, of a matched pair
         (step 7 of the module docstring). On the 640x480 ScanNet sample a wrong ``F``
         reached at most 0.0046 and a correct one at least 0.0156; the default lies
@@ -105,6 +108,7 @@ class ClassicalFlowConfig:
     learned_seeds: bool = True
     learned_max_keypoints: int = 2048
     learned_pixels_per_keypoint: int = 150
+    learned_adaptive: bool = True
     min_dense_support: float = 0.009
 
 
@@ -134,7 +138,8 @@ class ClassicalFlow:
             return None, {"learned_seeds": f"unavailable ({self._learned_unavailable})"}
         height, width = image_r.shape[:2]
         top_k = max(1, min(self.config.learned_max_keypoints, height * width // self.config.learned_pixels_per_keypoint))
-        matches = aliked_lightglue_matches(self._learned_variables, image_r, image_s, top_k)
+        matches = aliked_lightglue_matches(self._learned_variables, image_r, image_s, top_k,
+                                           adaptive=self.config.learned_adaptive)
         return (matches.points_r, matches.points_s), {"learned_seeds": "aliked_lightglue",
                                                       "learned_matches": int(len(matches.points_r))}
 
