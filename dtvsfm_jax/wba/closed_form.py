@@ -50,6 +50,12 @@ right-hand side; ``diag(H_pp) = sum w (J_u^2 + J_v^2)`` for the Marquardt dampin
 ``diag(S_schur) + sum c w (u^T J)^2``. The depth step is back-substituted per site,
 ``dd = -w j^T (e + J dp) / H_dd~``.
 
+Site blocks. A pass over the sites (:func:`direction_trial`, :func:`direction_reduced`,
+:func:`direction_cost`) runs on :data:`SITE_BLOCKS` contiguous blocks of the sites at once
+(``vmap`` over a ``(blocks, N / blocks)`` view, then the blocks' sums added): XLA:CPU
+runs the rows of such a reduction on separate threads, where it runs one flat reduction
+on one. The sums are the same up to the order of the additions.
+
 A direction enters as one :class:`Direction` (its pose, cameras, sites, weights and depths;
 sites as flat arrays ``(px, py, qx, qy)``); the results are named tuples
 (:class:`DirectionTerms`, :class:`DirectionBlocks`, :class:`ReducedShare`).
@@ -147,6 +153,31 @@ class ReducedShare(NamedTuple):
     diag_pp: jnp.ndarray
 
 
+#: Contiguous blocks of the sites per pass (module docstring). One direction's trial pass at
+#: 640x480 took 1.38 to 1.42 ms flat and 0.95 to 1.02 ms in 2 blocks on a 2-core CPU
+#: (4 and 8 blocks: no faster). A direction whose site count is not a multiple runs flat.
+SITE_BLOCKS = 2
+
+
+def _per_block(pass_fn, direction: Direction, *args):
+    """``pass_fn(block, *args)`` on each of the direction's site blocks, stacked on a leading axis."""
+    n = direction.depth.shape[0]
+    blocks = SITE_BLOCKS if n % SITE_BLOCKS == 0 else 1
+
+    def split(a):
+        return a.reshape(blocks, n // blocks)
+
+    blocked = dataclasses.replace(direction, sites=tuple(split(a) for a in direction.sites),
+                                  weights=split(direction.weights), depth=split(direction.depth))
+    axes = dataclasses.replace(direction, T=None, K_a=None, K_b=None, sites=(0,) * len(direction.sites), weights=0,
+                               depth=0)
+    return jax.vmap(pass_fn, in_axes=(axes,) + (None,) * len(args))(blocked, *args)
+
+
+def _summed(share: ReducedShare) -> ReducedShare:
+    return ReducedShare(*(jnp.sum(a, axis=0) for a in share))
+
+
 def _own_pass(*operands):
     """The operands behind an optimisation barrier, so that this pass shares nothing with others.
 
@@ -229,6 +260,10 @@ def direction_terms(direction: Direction) -> DirectionTerms:
 def direction_cost(direction: Direction):
     """``1/2 sum w |pi_b(X) - q|^2`` of one direction (no Jacobians)."""
     (direction,) = _own_pass(direction)
+    return jnp.sum(_per_block(_block_cost, direction))
+
+
+def _block_cost(direction: Direction):
     _, _, _, X = _camera_points(direction)
     u, v, _, in_front = _projection(direction.K_b, X, direction.min_depth)
     e_u, e_v = u - direction.sites[2], v - direction.sites[3]
@@ -343,6 +378,10 @@ def direction_reduced(direction: Direction, damping) -> ReducedShare:
     sites of products of the feature rows, taken in one fused pass.
     """
     direction, damping = _own_pass(direction, damping)
+    return _summed(_per_block(_block_reduced, direction, damping))
+
+
+def _block_reduced(direction: Direction, damping) -> ReducedShare:
     terms = direction_terms(direction)
     pairs, products = _reduction_terms(terms, damping)
     sums, _ = _fused_reduction(tuple(products), ())
@@ -383,6 +422,12 @@ def direction_trial(direction: Direction, dp, cameras_trial, damping, next_dampi
     """
     direction, dp, cameras_trial, damping, next_damping = _own_pass(direction, dp, cameras_trial, damping,
                                                                     next_damping)
+    blocks = _per_block(_block_trial, direction, dp, cameras_trial, damping, next_damping)
+    return DirectionTrial(blocks.depth.reshape(-1), jnp.sum(blocks.cost), _summed(blocks.share),
+                          jnp.max(blocks.local_step))
+
+
+def _block_trial(direction: Direction, dp, cameras_trial, damping, next_damping) -> DirectionTrial:
     dd = _depth_step(direction_terms(direction), damping, dp)
     depth = jnp.maximum(direction.depth + dd, direction.min_depth)
     T_trial, K_a_trial, K_b_trial = cameras_trial
