@@ -98,7 +98,8 @@ def test_ambiguous_poses_are_counted_among_the_successes_only():
     outcomes = [score_pair(sample, TimedEstimate(Estimate(T, flags=flags, failed=failed), 1.0))
                 for flags, failed in (({"pose_ambiguous": True, "pose_rival_cost_ratio": 1.01,
                                         "focal_profile_determined": False, "residual_correlation_area": 420.0,
-                                        "learned_seeds": "aliked_lightglue", "learned_matches": 120}, False),
+                                        "learned_seeds": "aliked_lightglue", "learned_matches": 120,
+                                        "learned_layers": 6}, False),
                                       ({"pose_ambiguous": False, "pose_rival_cost_ratio": 3.5}, False),
                                       ({"pose_ambiguous": True}, True), (None, False))]
     assert [o.pose_ambiguous for o in outcomes] == [True, False, True, None]
@@ -112,6 +113,7 @@ def test_ambiguous_poses_are_counted_among_the_successes_only():
     assert summary["per_pair"][0]["focal_profile_determined"] is False
     assert summary["per_pair"][0]["residual_correlation_area"] == 420.0
     assert summary["per_pair"][0]["learned_seeds"] == "aliked_lightglue" and summary["per_pair"][0]["learned_matches"] == 120
+    assert summary["per_pair"][0]["learned_layers"] == 6
 
 
 def test_demon_scoring_divides_the_ground_truth_by_the_baseline():

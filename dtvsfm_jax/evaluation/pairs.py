@@ -26,10 +26,11 @@ depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estima
 ``translation_direction_std_deg`` (:mod:`dtvsfm_jax.wba.covariance`), the focal lengths of
 the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
 calibration is unknown), ``pose_ambiguous``, ``pose_rival_cost_ratio``,
-``focal_profile_determined``, ``residual_correlation_area``, ``learned_seeds`` and
-``learned_matches`` (the estimate's flags of those names: the last two say whether the
-classical flow's seeds included ALIKED + LightGlue matches, and how many), null where the
-estimator gives none, and, with ground-truth depth, ``depth``.
+``focal_profile_determined``, ``residual_correlation_area``, ``learned_seeds``,
+``learned_matches`` and ``learned_layers`` (the estimate's flags of those names: the last
+three say whether the classical flow's seeds included ALIKED + LightGlue matches, how
+many, and after how many of its layers LightGlue stopped), null where the estimator
+gives none, and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
 
@@ -75,6 +76,7 @@ class PairOutcome:
     residual_correlation_area: float | None = None
     learned_seeds: str | None = None
     learned_matches: int | None = None
+    learned_layers: int | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
@@ -86,7 +88,8 @@ class PairOutcome:
                  "pose_rival_cost_ratio": self.pose_rival_cost_ratio,
                  "focal_profile_determined": self.focal_profile_determined,
                  "residual_correlation_area": self.residual_correlation_area,
-                 "learned_seeds": self.learned_seeds, "learned_matches": self.learned_matches}
+                 "learned_seeds": self.learned_seeds, "learned_matches": self.learned_matches,
+                 "learned_layers": self.learned_layers}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -162,7 +165,8 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        pose_rival_cost_ratio=flags.get("pose_rival_cost_ratio"),
                        focal_profile_determined=flags.get("focal_profile_determined"),
                        residual_correlation_area=flags.get("residual_correlation_area"),
-                       learned_seeds=flags.get("learned_seeds"), learned_matches=flags.get("learned_matches"))
+                       learned_seeds=flags.get("learned_seeds"), learned_matches=flags.get("learned_matches"),
+                       learned_layers=flags.get("learned_layers"))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],

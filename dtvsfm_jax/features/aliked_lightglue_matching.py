@@ -35,16 +35,18 @@ from dtvsfm_jax.features.aliked_keypoints import TOP_K, AlikedDescriptorHead, de
 from dtvsfm_jax.features.aliked_lightglue_weights import AlikedLightGlueVariables
 from dtvsfm_jax.features.aliked_network import AlikedNetwork
 from dtvsfm_jax.features.lightglue_adaptive import adaptive_lightglue_matches
-from dtvsfm_jax.features.lightglue_network import LightGlue, mutual_matches
+from dtvsfm_jax.features.lightglue_network import LAYERS, LightGlue, mutual_matches
 from dtvsfm_jax.program_cache import CachedProgram
 
 
 class LearnedMatches(NamedTuple):
-    """Matched keypoints ``(M, 2)`` float64 ``(x, y)`` pixels of both images and their match probability ``(M,)``."""
+    """Matched keypoints ``(M, 2)`` float64 ``(x, y)`` pixels of both images, their match probability ``(M,)``,
+    and the number of LightGlue layers run (fewer than 9 where it stopped early)."""
 
     points_r: np.ndarray
     points_s: np.ndarray
     probability: np.ndarray
+    layers: int
 
 
 #: XLA:CPU's YNNPACK fusions off: LightGlue at 2048 keypoints takes 3.9 s without them and
@@ -104,6 +106,7 @@ def aliked_lightglue_matches(variables: AlikedLightGlueVariables, image_r: np.nd
     if not adaptive:
         match = _compiled("aliked_lightglue_match", backend)
         points_r, points_s, valid, probability = jax.device_get(match(variables, jnp.asarray(images), top_k=top_k))
+        layers = LAYERS
     else:
         points, descriptors = jax.device_get(_compiled("aliked_keypoints", backend)(variables, jnp.asarray(images),
                                                                                       top_k=top_k))
@@ -111,5 +114,6 @@ def aliked_lightglue_matches(variables: AlikedLightGlueVariables, image_r: np.nd
                                              descriptors[1], (width, height), _compiler_options(backend))
         valid, probability = matches.match >= 0, matches.probability
         points_r, points_s = points[0], points[1][np.maximum(matches.match, 0)]
+        layers = matches.layers
     return LearnedMatches(points_r[valid].astype(np.float64), points_s[valid].astype(np.float64),
-                          probability[valid].astype(np.float64))
+                          probability[valid].astype(np.float64), int(layers))
