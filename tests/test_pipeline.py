@@ -182,11 +182,15 @@ def test_the_stages_compiled_one_by_one_give_the_pose_of_the_one_post_flow_funct
     assert errors.rotation < 0.2 and errors.translation < 1.0
     np.testing.assert_array_equal(evidence.mask_r, whole.mask_r)
     np.testing.assert_array_equal(evidence.mask_s, whole.mask_s)
+    # The same float32 arithmetic in differently fused programs: the WBA's sums over its two
+    # site blocks (dtvsfm_jax.wba.closed_form.SITE_BLOCKS) may be added in another order, which
+    # moved the cost after a refinement round by 2.4e-5 and the depths, whose parallax is small,
+    # by up to 1.5e-4 relative; the poses agree to 1e-5.
     np.testing.assert_allclose(split.history.T, whole.history.T, atol=1e-5)
-    np.testing.assert_allclose(split.history.cost, whole.history.cost, rtol=1e-5)
+    np.testing.assert_allclose(split.history.cost, whole.history.cost, rtol=1e-4)
     np.testing.assert_allclose(split.T, whole.T, atol=1e-5)
-    np.testing.assert_allclose(split.depth_r, whole.depth_r, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(split.depth_s, whole.depth_s, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(split.depth_r, whole.depth_r, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(split.depth_s, whole.depth_s, rtol=1e-3, atol=1e-6)
 
 
 def test_refinement_downweights_confident_outliers():
