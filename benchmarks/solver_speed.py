@@ -32,7 +32,11 @@ prior), at 160x120 unless stated:
 
 The memory floor: the bandwidth of a streaming kernel on this machine, the bytes any
 solver must move per iteration at 640x480 (:data:`FLOOR_BYTES_PER_SITE`), and ours per
-iteration from the 10- and 1-iteration solves.
+iteration from 10- and 1-iteration solves with the convergence test off
+(:data:`FLOOR_SOLVER`): the default solve converges after about six iterations and its
+later iterations do no work, so only a solve whose every iteration is a full one (a
+trial, and where it is rejected the reduced system at the kept point) measures an
+iteration.
 
 Last, the backward pass (gradient of a scalar of the solution with respect to flow and
 weights, implicit and unrolled adjoints) at 640x480. Backward rows time the whole
@@ -187,19 +191,25 @@ def objective_pieces(pair, dtype):
     return residuals, y0
 
 
-def run_ours(pair, batch, repeats, options=None, iterations=ITERATIONS):
+#: :data:`WBA_SOLVER` with its convergence test off (no accepted step meets ``rtol`` or
+#: ``xtol`` below zero), for the per-iteration time of the memory-floor row.
+FLOOR_SOLVER = dataclasses.replace(WBA_SOLVER, rtol=-1.0, xtol=-1.0)
+
+
+def run_ours(pair, batch, repeats, options=None, iterations=ITERATIONS, solver=WBA_SOLVER):
     """Our solver; ``options`` are the XLA compiler options (default: :mod:`solvers.compilation`'s)."""
     height, width = pair["flow_r"].shape[:2]
     options = compiler_options() if options is None else options
-    call = wba_call(WBAConfig(solver=dataclasses.replace(WBA_SOLVER, max_iterations=iterations)))
+    call = wba_call(WBAConfig(solver=dataclasses.replace(solver, max_iterations=iterations)))
     if batch == 1:
         fn, args = jax.jit(call, compiler_options=options), pair_args(pair)
     else:
         fn = jax.jit(jax.vmap(call), compiler_options=options)
         args = tuple(jnp.broadcast_to(a, (batch,) + a.shape) for a in pair_args(pair))
     median_ms, compile_s, out, cpu_ms = timed(fn, args, repeats)
+    extra = {} if solver is WBA_SOLVER else {"convergence_test": "off"}
     return case("ours", height, width, batch, "forward", median_ms, compile_s, jnp.max(out.cost), iters=iterations,
-                median_cpu_ms=round(cpu_ms, 3), compiler_options=options), median_ms
+                median_cpu_ms=round(cpu_ms, 3), compiler_options=options, **extra), median_ms
 
 
 #: Bytes per site, direction and iteration that any solver must move: read the site
@@ -211,7 +221,7 @@ def memory_floor(pair, repeats, ms_10, ms_1):
     """The memory-bandwidth floor of one iteration at ``pair``'s size, and ours per iteration.
 
     Bandwidth: a jitted ``2 x + 1`` over 64 MiB of float32 (read once, written once).
-    Ours per iteration: ``(t(10 iterations) - t(1 iteration)) / 9``.
+    Ours per iteration: ``(t(10 iterations) - t(1 iteration)) / 9``, both with :data:`FLOOR_SOLVER`.
     """
     height, width = pair["flow_r"].shape[:2]
     x = jnp.ones(16 * 2**20, jnp.float32)
@@ -519,8 +529,9 @@ def main(argv=None):
         row, forward_ms[size] = run_ours(pair, 1, repeats)
         cases.append(row)
     cases.append(run_ours(pairs[(480, 640)], 1, repeats, options={})[0])
-    one_iteration, ms_1 = run_ours(pairs[(480, 640)], 1, repeats, iterations=1)
-    cases += [one_iteration, memory_floor(pairs[(480, 640)], repeats, forward_ms[(480, 640)], ms_1)]
+    full_iterations, ms_10 = run_ours(pairs[(480, 640)], 1, repeats, solver=FLOOR_SOLVER)
+    one_iteration, ms_1 = run_ours(pairs[(480, 640)], 1, repeats, iterations=1, solver=FLOOR_SOLVER)
+    cases += [full_iterations, one_iteration, memory_floor(pairs[(480, 640)], repeats, ms_10, ms_1)]
     for batch in ((4,) if args.quick else (4, 16)):
         cases.append(run_ours(pairs[(120, 160)], batch, repeats)[0])
     ours_small_cost = cases[0]["final_cost"]  # ours at 160x120, batch 1

@@ -18,7 +18,10 @@ One iteration at ``x`` with damping ``lambda``, the damped Gauss-Newton step
 
 So an accepted iteration linearises once, at the trial point, and a problem with a fused
 trial (the two-view bundle adjustment's closed form) passes over its sites once or twice
-per iteration. (Under ``vmap`` the ``lax.cond`` runs both branches.)
+per iteration. A step from a state that has converged, or has nothing to solve, changes
+only the iteration count and the cost history and does no work (a ``lax.cond``): in
+``LoopMode.FIXED`` the iterations after convergence are free. (Under ``vmap`` a
+``lax.cond`` runs both branches.)
 
 Convergence test after an accepted step: ``f(x) - f(x') <= rtol * f(x)``, or
 ``f(x') <= atol``, or a small step, ``max |dp| <= xtol`` and ``|d'_i - d_i| <= xtol (1 +
@@ -132,23 +135,36 @@ class LevenbergMarquardt:
         )
 
     def step(self, problem: StructuredProblem, state: LMState, data: ProblemData) -> LMState:
-        """One iteration: trial of the known step, accept or reject, the next step (module docstring)."""
+        """One iteration: trial of the known step, accept or reject, the next step (module docstring).
+
+        From a converged state, or one with nothing to solve, only the iteration count and
+        the cost history move (no trial is evaluated).
+        """
+        solvable = state.status == Status.MAX_ITERATIONS  # neither converged already, nor NO_DATA / NONFINITE
+        return jax.lax.cond(solvable, lambda: self._iterate(problem, state, data), lambda: self._frozen(state))
+
+    @staticmethod
+    def _frozen(state: LMState) -> LMState:
+        iteration = state.iteration + 1
+        return state._replace(iteration=iteration, cost_history=state.cost_history.at[iteration].set(state.cost))
+
+    def _iterate(self, problem: StructuredProblem, state: LMState, data: ProblemData) -> LMState:
+        """:meth:`step` from a state still to be solved."""
         accepted_damping = jnp.maximum(state.damping * self.damping_decrease, self.min_damping)
         if not self.adaptive_damping:
             accepted_damping = state.damping
         trial: Trial = problem.trial(state.x, data, state.step, state.damping,
                                      accepted_damping.astype(state.damping.dtype))
-        solvable = state.status == Status.MAX_ITERATIONS  # neither converged already, nor NO_DATA / NONFINITE
         finite = jnp.isfinite(trial.cost)
         if self.adaptive_damping:
-            accept = solvable & finite & (trial.cost <= state.cost)
+            accept = finite & (trial.cost <= state.cost)
             rejected_damping = jnp.minimum(state.damping * self.damping_increase,
                                            self.max_damping).astype(state.damping.dtype)
             damping = jnp.where(accept, accepted_damping, rejected_damping).astype(state.damping.dtype)
             x, step = jax.lax.cond(accept, lambda: (trial.x, trial.next_step),
                                    lambda: (state.x, problem.global_step(state.x, data, rejected_damping)))
         else:
-            accept = solvable & finite
+            accept = finite
             damping = state.damping
             x = _select(accept, trial.x, state.x)
             # a rejected (non-finite) trial leaves x and the damping, hence the step, as they were

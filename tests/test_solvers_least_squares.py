@@ -49,6 +49,27 @@ def test_converges_to_a_stationary_point(x64):
     np.testing.assert_allclose(jnp.linalg.norm(solution.x.globals.pose[:3, 3]), 1.0, atol=1e-9)  # gauge
 
 
+def test_fixed_iterations_after_convergence_change_nothing_but_the_count(x64):
+    # A fixed budget larger than needed: the steps after convergence are frozen (a lax.cond
+    # skips their trial), so the solution is the tolerance loop's, its history flat after it.
+    x_true, x0, data = structured_toy.make()
+    tolerance = LevenbergMarquardt(max_iterations=60, mode=LoopMode.TOLERANCE, rtol=1e-8)
+    fixed = LevenbergMarquardt(max_iterations=60, mode=LoopMode.FIXED, rtol=1e-8)
+    stopped, frozen = run(x0, data, tolerance, Implicit()), run(x0, data, fixed, Implicit())
+    assert int(stopped.status) == int(frozen.status) == Status.CONVERGED
+    steps = int(stopped.iterations)
+    assert steps < 60 and int(frozen.iterations) == 60
+    np.testing.assert_array_equal(frozen.x.globals.pose, stopped.x.globals.pose)
+    np.testing.assert_array_equal(frozen.x.locals[0], stopped.x.locals[0])
+    np.testing.assert_array_equal(frozen.cost_history[:steps + 1], stopped.cost_history[:steps + 1])
+    np.testing.assert_array_equal(frozen.cost_history[steps:], np.full(61 - steps, float(stopped.cost)))
+    state = fixed.init(structured_toy.PROBLEM, frozen.x, data)._replace(status=jnp.int32(Status.CONVERGED))
+    after = fixed.step(structured_toy.PROBLEM, state, data)
+    for name in ("cost", "damping", "step", "status"):
+        np.testing.assert_array_equal(getattr(after, name), getattr(state, name))
+    assert int(after.iteration) == 1 and float(after.cost_history[1]) == float(state.cost)
+
+
 def test_gradient_implicit_exact_hessian_matches_finite_differences(x64):
     _, x0, data = structured_toy.make(noise=0.5)
     loss = lambda s, adjoint: summary(run(x0, perturbed(data, s), TIGHT, adjoint).x)  # noqa: E731
