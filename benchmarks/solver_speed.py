@@ -32,7 +32,8 @@ prior), at 160x120 unless stated:
 
 The memory floor: the bandwidth of a streaming kernel on this machine, the bytes any
 solver must move per iteration at 640x480 (:data:`FLOOR_BYTES_PER_SITE`), and ours per
-iteration from 10- and 1-iteration solves with the convergence test off
+iteration from pairs of adjacent 10- and 1-iteration solves (:func:`memory_floor`) with
+the convergence test off
 (:data:`FLOOR_SOLVER`): the default solve converges after about six iterations and its
 later iterations do no work, so only a solve whose every iteration is a full one (a
 trial, and where it is rejected the reduced system at the kept point) measures an
@@ -217,20 +218,47 @@ def run_ours(pair, batch, repeats, options=None, iterations=ITERATIONS, solver=W
 FLOOR_BYTES_PER_SITE = 4 * (4 + 1 + 1 + 1)
 
 
+#: Pairs of adjacent 10- and 1-iteration solves behind the per-iteration time of the floor row.
+FLOOR_PAIRS = 40
+
+
 def memory_floor(pair, repeats, ms_10, ms_1):
     """The memory-bandwidth floor of one iteration at ``pair``'s size, and ours per iteration.
 
     Bandwidth: a jitted ``2 x + 1`` over 64 MiB of float32 (read once, written once).
-    Ours per iteration: ``(t(10 iterations) - t(1 iteration)) / 9``, both with :data:`FLOOR_SOLVER`.
+    Ours per iteration, both solves with :data:`FLOOR_SOLVER`:
+
+    * ``ours_ms_per_iteration``: the median over :data:`FLOOR_PAIRS` pairs of adjacent
+      calls of ``(t(10 iterations) - t(1 iteration)) / 9``, with its quartiles
+      (``ours_ms_per_iteration_quartiles``): the two calls of a pair see the same state of
+      a shared machine, whose load moves a whole solve by more than the difference;
+    * ``ours_ms_per_iteration_from_medians``: ``(ms_10 - ms_1) / 9`` from the two rows'
+      medians (the earlier estimate).
     """
     height, width = pair["flow_r"].shape[:2]
     x = jnp.ones(16 * 2**20, jnp.float32)
     stream_ms, _, _, _ = timed(jax.jit(lambda v: 2.0 * v + 1.0), (x,), repeats)
     bandwidth = 2 * x.nbytes / (stream_ms / 1000.0)
     floor_bytes = 2 * height * width * FLOOR_BYTES_PER_SITE
+    solves = [jax.jit(wba_call(WBAConfig(solver=dataclasses.replace(FLOOR_SOLVER, max_iterations=k))),
+                      compiler_options=compiler_options()) for k in (ITERATIONS, 1)]
+    args = pair_args(pair)
+    for solve in solves:
+        jax.block_until_ready(solve(*args))
+    per_iteration = []
+    for _ in range(FLOOR_PAIRS):
+        times = []
+        for solve in solves:
+            start = time.perf_counter()
+            jax.block_until_ready(solve(*args))
+            times.append(1000.0 * (time.perf_counter() - start))
+        per_iteration.append((times[0] - times[1]) / (ITERATIONS - 1))
+    quartiles = np.percentile(per_iteration, [25, 50, 75])
     row = dict(solver="memory_floor", height=height, width=width, bandwidth_gb_s=round(bandwidth / 1e9, 2),
                floor_bytes_per_iteration=floor_bytes, floor_ms_per_iteration=round(1000.0 * floor_bytes / bandwidth, 3),
-               ours_ms_per_iteration=round((ms_10 - ms_1) / (ITERATIONS - 1), 3))
+               ours_ms_per_iteration=round(float(quartiles[1]), 3),
+               ours_ms_per_iteration_quartiles=[round(float(q), 3) for q in quartiles[[0, 2]]],
+               ours_ms_per_iteration_from_medians=round((ms_10 - ms_1) / (ITERATIONS - 1), 3))
     print(json.dumps(row), flush=True)
     return row
 
