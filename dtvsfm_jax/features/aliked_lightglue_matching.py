@@ -11,9 +11,9 @@ LightGlue runs in one of two ways:
 
 * ``adaptive=True`` (the default, as the reference runs it): with early stopping and
   point pruning (:mod:`.lightglue_adaptive`), one compiled program for the keypoints and
-  descriptors, then a program per layer on the keypoints still in play. On a 640x480
-  ScanNet pair with 2048 keypoints most keypoints have no partner and leave after the
-  first layers (figures in the README).
+  descriptors, then a program per layer on the keypoints still in play. On the 640x480
+  ScanNet pairs with 2048 keypoints LightGlue stopped after 3 to 8 of its 9 layers
+  (figures in the README).
 * ``adaptive=False``: all nine layers on every keypoint (:class:`.lightglue_network.LightGlue`),
   the whole match one program of static shapes, which ``vmap`` and ``grad`` can enter.
 

@@ -14,8 +14,9 @@ layer ``i``'s assignment head:
   where it is confident and unmatchable, i.e. it stays where ``sigmoid(z) > 0.01`` or
   ``c <= tau_i``.
 
-A keypoint that was pruned has no match. On wide-baseline pairs most keypoints have no
-partner and go after the first layers, which is where the saving is.
+A keypoint that was pruned has no match. Pruning needs a keypoint to be confident as
+well as unmatchable: on the 640x480 ScanNet pairs most of the 2048 keypoints per image
+stay to the end, and nearly all of the saving is early stopping (README).
 
 The sets then change size from layer to layer, so each layer runs as a compiled program
 on sets padded to a size of :data:`BUCKETS` with masks of the valid keypoints
@@ -38,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtvsfm_jax.buckets import round_up
 from dtvsfm_jax.features.lightglue_network import (LAYERS, CrossBlock, LightGlue, MatchAssignment, SelfBlock,
                                                    TokenConfidence, mutual_matches)
 
@@ -62,7 +64,7 @@ def bucket_size(count: int) -> int:
     for size in BUCKETS:
         if size >= count:
             return size
-    return -(-count // BUCKETS[-1]) * BUCKETS[-1]
+    return round_up(count, BUCKETS[-1])
 
 
 class AdaptiveMatches(NamedTuple):
