@@ -3,22 +3,33 @@
 ``python benchmarks/self_calibration.py --json PATH [--quick] [--scannet DIR] [--synthetic-pairs N]
 [--only synthetic|scannet]``
 
-Every pair runs twice in this process on the same flow (computed once per pair): with
-its known intrinsics (``calibration="known"``) and with them withheld
-(``calibration="shared_focal"``: the principal point at the image centre, the focal
-length started by the focal search of :mod:`dtvsfm_jax.pipeline.initial_pose`, whose
-candidates include Bougnoux's focal lengths of the RANSAC's fundamental matrix, or the
-size prior 1.2 max(W, H) where the search brackets no minimum, and refined by the bundle
-adjustment). Reported per dataset and mode: AUC@5/10/20 (percent, SuperGlue's
-``pose_auc``, failures at 180 degrees), failures, the median time after the flow (the
-RANSAC, with the focal search where the focal is unknown, the WBA and the refinement;
-each mode runs the first pair once untimed first, so compilation is not timed); for the
-withheld mode the median relative error of the final focal length (over the pairs that
-did not fail, ``n_focal_error``) and of its start against the true focal length (the mean
-of the true ``fx`` and ``fy`` of the evaluated images), how many starts came from the size prior, the pairs whose focal the flag
-``focal_observed`` says the data did not decide, and the number of matched pairs whose
-focal search's profile did not determine the focal (``focal_profile_determined`` false)
-with the median final focal error of those and of the others.
+Every pair runs in this process in three modes:
+
+- ``known``: its known intrinsics (``calibration="known"``), on a flow computed once per
+  pair (the classical flow's free fundamental matrix);
+- ``shared_focal``: the intrinsics withheld (``calibration="shared_focal"``: the principal
+  point at the image centre, the focal length started by the focal search of
+  :mod:`dtvsfm_jax.pipeline.initial_pose`, whose candidates include Bougnoux's focal
+  lengths of the RANSAC's fundamental matrix, or the size prior 1.2 max(W, H) where the
+  search brackets no minimum, and refined by the bundle adjustment), with the flow the
+  pipeline computes itself: on the classical flow its epipolar geometry is then that of a
+  shared focal length (``calibrated_flow``, :func:`dtvsfm_jax.pipeline.initial_pose.flow_epipolar_fit`);
+- ``shared_focal_free_fundamental``: withheld as well, on the ``known`` mode's flow (a free
+  fundamental matrix; what ``--no-calibrated-flow`` gives).
+
+Where the flow is given rather than computed (the synthetic true flow plus noise) the two
+withheld modes run on the same flow and agree. Reported per dataset and mode:
+AUC@5/10/20 (percent, SuperGlue's ``pose_auc``, failures at 180 degrees), failures, the
+median time after the flow (the RANSAC, with the focal search where the focal is unknown,
+the WBA and the refinement; each mode runs the first pair once untimed first, so
+compilation is not timed) and, where the mode computed its flow, the median flow time; for
+the withheld modes the median relative error of the final focal length (over the pairs
+that did not fail, ``n_focal_error``) and of its start against the true focal length (the
+mean of the true ``fx`` and ``fy`` of the evaluated images), how many starts came from the
+size prior, the pairs whose focal the flag ``focal_observed`` says the data did not
+decide, and the number of matched pairs whose focal search's profile did not determine the
+focal (``focal_profile_determined`` false) with the median final focal error of those and
+of the others.
 
 Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
 beside the repository, skipped with a message where absent; 15 pairs at 640x480, the
@@ -53,7 +64,9 @@ DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
 SYNTHETIC_SEED0 = 6_000_000
 SYNTHETIC_SIZE = (192, 144)
 SYNTHETIC_NOISE_PX = 0.5
-MODES = ("known", "shared_focal")
+MODES = ("known", "shared_focal", "shared_focal_free_fundamental")
+#: Each mode's ``wba.calibration``.
+CALIBRATION = {"known": "known", "shared_focal": "shared_focal", "shared_focal_free_fundamental": "shared_focal"}
 
 
 def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
@@ -64,14 +77,18 @@ def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
                           pair.valid_s.astype(np.float32))
 
 
-def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
-    """Both modes on every pair (module docstring)."""
-    pipelines = {mode: replace_fields(PipelineConfig(), {"wba.calibration": mode}) for mode in MODES}
+def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_flow: bool) -> dict:
+    """The three modes on every pair (module docstring); ``pipeline_flow``: the ``shared_focal`` mode
+    computes its own classical flow (else it runs on ``flows`` too)."""
+    pipelines = {mode: TwoViewSfM(replace_fields(PipelineConfig(), {"wba.calibration": CALIBRATION[mode]}))
+                 for mode in MODES}
 
     def run(mode, sample, flow):
         K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
-        return TwoViewSfM(pipelines[mode], flow_backend=lambda image_r, image_s: flow).run(sample.image_r,
-                                                                                            sample.image_s, *K)
+        pipeline = pipelines[mode]
+        if not (pipeline_flow and mode == "shared_focal"):
+            pipeline = TwoViewSfM(pipeline.config, flow_backend=lambda image_r, image_s: flow)
+        return pipeline.run(sample.image_r, sample.image_s, *K)
 
     for mode in MODES:  # compilation, untimed
         run(mode, samples[0], flows[0])
@@ -82,8 +99,9 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
         for mode in MODES:
             start = time.perf_counter()
             result = run(mode, sample, flow)
+            flow_ms = result.timings_ms.get("flow", 0.0) if pipeline_flow and mode == "shared_focal" else None
             entry = {"failed": result.failed, "failure_reason": result.failure_reason,
-                     "post_flow_ms": 1000.0 * (time.perf_counter() - start)}  # the flow is given
+                     "post_flow_ms": 1000.0 * (time.perf_counter() - start) - (flow_ms or 0.0), "flow_ms": flow_ms}
             if result.failed:
                 entry.update(rotation_error_deg=FAILED_ERROR_DEG, translation_error_deg=FAILED_ERROR_DEG,
                              pose_error_deg=FAILED_ERROR_DEG)
@@ -99,13 +117,14 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction]) -> dict:
                              if "focal_start_r" in result.flags else None,
                              focal_observed=result.flags.get("focal_observed"), focal_std_px=result.focal_std_px,
                              focal_profile_contrast=result.flags.get("focal_profile_contrast"),
-                             focal_profile_determined=result.flags.get("focal_profile_determined"))
+                             focal_profile_determined=result.flags.get("focal_profile_determined"),
+                             epipolar_fit=result.flags.get("epipolar_fit"), flow_focal=result.flags.get("flow_focal"))
             row[mode] = entry
         rows.append(row)
         print(f"{sample.name0}: " + ", ".join(
             f"{mode} e {row[mode]['pose_error_deg']:.2f} deg" for mode in MODES)
-              + (f", focal {row['shared_focal'].get('focal', float('nan')):.1f} (true {true_focal:.1f}, start "
-                 f"{row['shared_focal'].get('focal_start') or float('nan'):.1f})"), file=sys.stderr)
+              + "".join(f", {mode} focal {row[mode].get('focal', float('nan')):.1f}" for mode in MODES[1:])
+              + f" (true {true_focal:.1f})", file=sys.stderr)
     return summarise(rows)
 
 
@@ -114,24 +133,27 @@ def summarise(rows: list[dict]) -> dict:
     for mode in MODES:
         errors = [row[mode]["pose_error_deg"] for row in rows]
         auc = 100.0 * pose_auc(errors)
+        flow_ms = [row[mode]["flow_ms"] for row in rows if row[mode]["flow_ms"] is not None]
         summary[mode] = {"auc@5": float(auc[0]), "auc@10": float(auc[1]), "auc@20": float(auc[2]),
                          "n_failed": sum(row[mode]["failed"] for row in rows),
-                         "median_post_flow_ms": float(np.median([row[mode]["post_flow_ms"] for row in rows]))}
-    withheld = [row["shared_focal"] for row in rows if "focal" in row["shared_focal"]]
-    final = [entry["focal_error_rel"] for entry in withheld if not entry["failed"]]
-    starts = [entry["focal_start_error_rel"] for entry in withheld if entry.get("focal_start_error_rel") is not None]
-    matched = [entry for entry in withheld if not entry["failed"]]
-    determined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"]]
-    undetermined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"] is False]
-    summary["shared_focal"].update(
-        median_focal_error_rel=float(np.median(final)) if final else None, n_focal_error=len(final),
-        n_focal_profile_undetermined=len(undetermined),
-        median_focal_error_rel_profile_determined=float(np.median(determined)) if determined else None,
-        median_focal_error_rel_profile_undetermined=float(np.median(undetermined)) if undetermined else None,
-        median_focal_start_error_rel=float(np.median(starts)) if starts else None,
-        n_focal_from_size_prior=sum(entry.get("focal_source") == "size_prior" for entry in withheld),
-        n_focal_not_observed=sum(entry.get("focal_observed") == [False] for entry in withheld))
-    summary["auc@20_known_minus_withheld"] = summary["known"]["auc@20"] - summary["shared_focal"]["auc@20"]
+                         "median_post_flow_ms": float(np.median([row[mode]["post_flow_ms"] for row in rows])),
+                         "median_flow_ms": float(np.median(flow_ms)) if flow_ms else None}
+    for mode in MODES[1:]:
+        withheld = [row[mode] for row in rows if "focal" in row[mode]]
+        final = [entry["focal_error_rel"] for entry in withheld if not entry["failed"]]
+        starts = [entry["focal_start_error_rel"] for entry in withheld if entry.get("focal_start_error_rel") is not None]
+        matched = [entry for entry in withheld if not entry["failed"]]
+        determined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"]]
+        undetermined = [entry["focal_error_rel"] for entry in matched if entry["focal_profile_determined"] is False]
+        summary[mode].update(
+            median_focal_error_rel=float(np.median(final)) if final else None, n_focal_error=len(final),
+            n_focal_profile_undetermined=len(undetermined),
+            median_focal_error_rel_profile_determined=float(np.median(determined)) if determined else None,
+            median_focal_error_rel_profile_undetermined=float(np.median(undetermined)) if undetermined else None,
+            median_focal_start_error_rel=float(np.median(starts)) if starts else None,
+            n_focal_from_size_prior=sum(entry.get("focal_source") == "size_prior" for entry in withheld),
+            n_focal_not_observed=sum(entry.get("focal_observed") == [False] for entry in withheld))
+        summary[f"auc@20_known_minus_{mode}"] = summary["known"]["auc@20"] - summary[mode]["auc@20"]
     summary["per_pair"] = rows
     return summary
 
@@ -141,7 +163,7 @@ def scannet(folder: Path, limit: int | None) -> dict:
     samples = list(iter_pair_samples(records, folder, resize=(640, 480)))
     backend = make_flow_backend("classical")
     flows = [backend(sample.image_r, sample.image_s) for sample in samples]
-    return run_pairs(samples, flows)
+    return run_pairs(samples, flows, pipeline_flow=True)
 
 
 def synthetic(count: int) -> dict:
@@ -151,8 +173,9 @@ def synthetic(count: int) -> dict:
                           pair.T_0to1) for k, pair in enumerate(pairs)]
     backend = make_flow_backend("classical")
     return {"true_flow_plus_noise": run_pairs(samples, [true_flow_with_noise(pair, SYNTHETIC_SEED0 + k)
-                                                        for k, pair in enumerate(pairs)]),
-            "classical_flow": run_pairs(samples, [backend(sample.image_r, sample.image_s) for sample in samples])}
+                                                        for k, pair in enumerate(pairs)], pipeline_flow=False),
+            "classical_flow": run_pairs(samples, [backend(sample.image_r, sample.image_s) for sample in samples],
+                                        pipeline_flow=True)}
 
 
 def _headline(part: dict) -> dict:

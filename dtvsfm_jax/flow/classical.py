@@ -20,7 +20,8 @@ Pipeline for an image pair ``(I_r, I_s)`` (8-bit grey for OpenCV):
    hypothesis, the best candidate chosen per pixel.
 4. ``F`` is re-estimated (MAGSAC++) from the dense pixels whose confidence without the
    epipolar factor is at least ``dense_seed_confidence``: they sample the whole overlap,
-   the seeds only a few spots.
+   the seeds only a few spots. A caller that knows more of the cameras passes an
+   ``epipolar_fit`` (below) that re-estimates it instead.
 5. Densification, ``densification_passes`` times: confident dense pixels become seeds
    of further local homographies, whose candidates compete with the current flow under
    a selection score that now includes the epipolar factor; ``F`` is re-estimated after
@@ -38,12 +39,28 @@ the pair is reported as unmatched: every confidence is zero, ``sparse`` is None 
 the dense support does). The backend says it cannot match rather than return confident wrong
 flow. The dense re-estimation of ``F`` never replaces a missing seed ``F``.
 
+The epipolar fit. Steps 4 and 5 select and score every dense pixel by its agreement with
+``F``, so the confident flow fits the final ``F`` closely, more closely than it fits the
+true geometry: on the ScanNet sample's 640x480 pairs the confident correspondences lie a
+median 0.1 to 0.35 px from one fitted fundamental matrix, and 0.7 to 4 px from the
+ground-truth pose's. A free ``F`` has seven degrees of freedom; where the focal length is
+unknown the cameras have six (the essential matrix's five and one shared focal length),
+and the seventh, fitted to the flow's errors, carries a focal length the flow then agrees
+with. ``ClassicalFlow()(image_r, image_s, epipolar_fit=fit)`` replaces the re-estimation
+of steps 4 and 5 by ``fit(points_r, points_s, (W, H)) -> (F or None, inliers, flags)``
+(the pipeline passes :func:`dtvsfm_jax.pose.focal_search.shared_focal_fundamental` where
+the focal length is unknown; the flow itself imports no pose estimator). The seeds'
+``F`` of step 1 stays a free one. The fit's flags of the last re-estimation join the
+prediction's, with ``epipolar_fit`` ("fundamental" or the fit's name).
+
 Pixel ``(i, j)`` has its centre at ``(x, y) = (j, i)``, as in OpenCV.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import Callable
 
 import jax
 import numpy as np
@@ -58,6 +75,10 @@ from dtvsfm_jax.flow.local_alignment import LocalAlignmentConfig, alignment_hypo
 from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinement, PrewarpRefinementConfig
 from dtvsfm_jax.flow.sparse_matching import SparseMatchingConfig, estimate_fundamental, match_and_verify
 from dtvsfm_jax.validation import check_image_pair
+
+#: ``fit(points_r (N, 2), points_s (N, 2), (W, H)) -> (F (3, 3) or None, inlier count, flags)``, the
+#: re-estimation of ``F`` a caller may pass (module docstring).
+EpipolarFit = Callable[[np.ndarray, np.ndarray, tuple[int, int]], tuple[np.ndarray | None, int, dict]]
 
 #: Fixed seed of the random subsets of dense pixels (results are deterministic).
 SUBSET_SEED = 0
@@ -146,11 +167,16 @@ class ClassicalFlow:
                                                       "learned_matches": int(len(matches.points_r)),
                                                       "learned_layers": matches.layers}
 
-    def __call__(self, image_r: np.ndarray, image_s: np.ndarray) -> FlowPrediction:
+    def __call__(self, image_r: np.ndarray, image_s: np.ndarray, epipolar_fit: EpipolarFit | None = None
+                 ) -> FlowPrediction:
+        """The flow of the module docstring; ``epipolar_fit`` re-estimates ``F`` in steps 4 and 5 where given."""
         config = self.config
         image_r, image_s = check_image_pair(image_r, image_s)
         gray_r, gray_s = photometric.to_gray_uint8(image_r), photometric.to_gray_uint8(image_s)
         candidates, flags = self.learned_candidates(image_r, image_s)
+        flags["epipolar_fit"] = "fundamental" if epipolar_fit is None else getattr(epipolar_fit, "__name__",
+                                                                                   type(epipolar_fit).__name__)
+        reestimate = functools.partial(self.reestimate_fundamental, epipolar_fit=epipolar_fit, flags=flags)
         seeds = match_and_verify(gray_r, gray_s, config.matching, candidates)
         flags["seeds_verified"] = int(len(seeds.points_r))
         hypotheses = [np.eye(3)]
@@ -161,12 +187,12 @@ class ClassicalFlow:
                                   f"unmatched, confidence zero: {seeds.status}", flags)
         hypotheses += alignment_hypotheses(seeds.points_r, seeds.points_s, config.alignment)
         flow_r2s, flow_s2r = self.refinement(gray_r, gray_s, hypotheses)
-        fundamental = self.reestimate_fundamental(gray_r, gray_s, flow_r2s, flow_s2r, seeds.fundamental)
+        fundamental = reestimate(gray_r, gray_s, flow_r2s, flow_s2r, seeds.fundamental)
         for _ in range(config.densification_passes):
             points_r, points_s = self.dense_seeds(gray_r, gray_s, flow_r2s, flow_s2r, fundamental)
             hypotheses = alignment_hypotheses(points_r, points_s, config.dense_alignment)
             flow_r2s, flow_s2r = self.refinement(gray_r, gray_s, hypotheses, fundamental, (flow_r2s, flow_s2r))
-            fundamental = self.reestimate_fundamental(gray_r, gray_s, flow_r2s, flow_s2r, fundamental)
+            fundamental = reestimate(gray_r, gray_s, flow_r2s, flow_s2r, fundamental)
         confidence_r = confidence_factors(gray_r, gray_s, flow_r2s, flow_s2r, fundamental, config.confidence).product()
         confidence_s = confidence_factors(gray_s, gray_r, flow_s2r, flow_r2s, fundamental.T, config.confidence).product()
         support = min(float(confidence_r.mean()), float(confidence_s.mean()))
@@ -193,13 +219,21 @@ class ClassicalFlow:
         points_r = photometric.pixel_grid(height, width).reshape(-1, 2)[index]
         return points_r, points_r + flow_r2s.reshape(-1, 2)[index]
 
-    def reestimate_fundamental(self, gray_r, gray_s, flow_r2s, flow_s2r, fundamental: np.ndarray) -> np.ndarray:
-        """``F`` by MAGSAC++ on confident dense pixels (epipolar factor left out), else ``fundamental``.
+    def reestimate_fundamental(self, gray_r, gray_s, flow_r2s, flow_s2r, fundamental: np.ndarray,
+                               epipolar_fit: EpipolarFit | None = None, flags: dict | None = None) -> np.ndarray:
+        """``F`` from confident dense pixels (epipolar factor left out), else ``fundamental``.
 
+        By MAGSAC++, or by ``epipolar_fit`` where given (its flags then update ``flags``).
         The new estimate is kept when it has at least as many inliers as the seed
         verification demands.
         """
         factors = confidence_factors(gray_r, gray_s, flow_r2s, flow_s2r, None, self.config.confidence)
         points_r, points_s = self.subset(factors.product(), flow_r2s)
-        refined, inliers, _ = estimate_fundamental(points_r, points_s, self.config.matching)
-        return refined if refined is not None and inliers.sum() >= self.config.matching.min_verified else fundamental
+        if epipolar_fit is None:
+            refined, inliers, _ = estimate_fundamental(points_r, points_s, self.config.matching)
+        else:
+            refined, inliers, fit_flags = epipolar_fit(points_r, points_s, gray_r.shape[::-1])
+            if flags is not None:
+                flags.update(fit_flags)
+        keep = refined is not None and np.sum(inliers) >= self.config.matching.min_verified
+        return refined if keep else fundamental

@@ -184,6 +184,10 @@ class PipelineConfig:
         length (pixels of the images as given to the pipeline) to start from and centre
         the weak focal prior on; None: the given intrinsics', or else estimated from the
         correspondences (:mod:`.initial_pose`). An error where K is known.
+      calibrated_flow: where the focal length is unknown and not given, the classical flow
+        the pipeline builds fits its epipolar geometry with one shared focal length
+        (:func:`.initial_pose.flow_epipolar_fit`) instead of a free fundamental matrix;
+        no effect otherwise, or on a flow backend passed in.
     """
 
     flow_backend: str = "classical"
@@ -200,6 +204,7 @@ class PipelineConfig:
     min_correspondences: int = 30
     seed: int = 0
     focal_prior: float | None = None
+    calibrated_flow: bool = True
 
     def __post_init__(self):
         _check([

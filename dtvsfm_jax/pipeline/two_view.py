@@ -18,7 +18,9 @@ the result is built by :func:`.result.build_result`.
 Intrinsics: with ``config.wba.calibration == "known"`` (the default) ``K_r`` and ``K_s``
 are required; with "shared_focal" or "two_focals" they are optional (the start of the
 estimate where given; :func:`.initial_pose.starting_intrinsics`) and the result carries
-the estimated ones.
+the estimated ones. Where the focal length is unknown and not given, the classical flow
+the pipeline builds fits its epipolar geometry with one shared focal length
+(``config.calibrated_flow``, :func:`.initial_pose.flow_epipolar_fit`).
 
 Stages timed (``TwoViewResult.timings_ms``): ``flow``; with the host backend ``ransac``
 (sample, estimate, polish) and ``wba_and_refinement`` (mask, WBA, refinement); with the
@@ -40,7 +42,8 @@ from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.flow.base import FlowBackend, make_flow_backend
 from dtvsfm_jax.pipeline.batched import pair_keys
 from dtvsfm_jax.pipeline.config import PipelineConfig
-from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches, starting_intrinsics
+from dtvsfm_jax.pipeline.initial_pose import (DenseFlow, flow_epipolar_fit, host_initial_pose, padded_sparse_matches,
+                                            starting_intrinsics)
 from dtvsfm_jax.pipeline.post_flow import estimate_pose_from_flow, failure_reason, refine_initial_pose_jit
 from dtvsfm_jax.pipeline.refinement_depth import DepthNetworkInputs
 from dtvsfm_jax.pipeline.result import TwoViewResult, build_result
@@ -74,11 +77,13 @@ class TwoViewSfM:
     def __init__(self, config: PipelineConfig = PipelineConfig(), flow_backend: FlowBackend | None = None,
                  on_stage=None):
         self.config = config
+        self._classical_flow_built = False  # a classical flow of its own takes the run's epipolar fit
         if flow_backend is None and config.flow_backend == "classical":
             # imported on use: the configuration imports neither OpenCV nor a flow backend
             from dtvsfm_jax.flow.classical import ClassicalFlowConfig
 
             flow_backend = make_flow_backend("classical", config=ClassicalFlowConfig(learned_seeds=config.learned_seeds))
+            self._classical_flow_built = True
         elif flow_backend is None:
             flow_backend = make_flow_backend(config.flow_backend)
         self.flow_backend = flow_backend
@@ -104,8 +109,10 @@ class TwoViewSfM:
             K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
         timer = _StageTimer(self.on_stage)
 
+        epipolar_fit = flow_epipolar_fit(K_r, config) if self._classical_flow_built else None
         with timer.stage("flow"):
-            prediction = self.flow_backend(image_r, image_s)
+            prediction = (self.flow_backend(image_r, image_s) if epipolar_fit is None
+                          else self.flow_backend(image_r, image_s, epipolar_fit=epipolar_fit))
         flow = DenseFlow.of(prediction)
         sparse_matches = prediction.sparse if config.use_sparse_matches else None
         sparse = padded_sparse_matches(sparse_matches)

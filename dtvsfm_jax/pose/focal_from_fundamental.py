@@ -39,7 +39,8 @@ def size_prior_focal(width: int, height: int) -> float:
     return SIZE_PRIOR_FACTOR * float(max(width, height))
 
 
-def _cross_matrix(v: np.ndarray) -> np.ndarray:
+def cross_matrix(v: np.ndarray) -> np.ndarray:
+    """``[v]_x``, the ``(3, 3)`` matrix with ``[v]_x w = v x w``."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
@@ -47,7 +48,7 @@ def _squared_focal(F: np.ndarray, e_other: np.ndarray) -> float:
     """``f^2`` of the camera on the right of ``F``, principal points at the origin (``p = (0, 0, 1)``)."""
     I_tilde = np.diag([1.0, 1.0, 0.0])
     p = np.array([0.0, 0.0, 1.0])
-    left = p @ _cross_matrix(e_other) @ I_tilde
+    left = p @ cross_matrix(e_other) @ I_tilde
     numerator = -(left @ F @ p) * (p @ F.T @ p)
     denominator = left @ F @ I_tilde @ F.T @ p
     if not np.isfinite(denominator) or abs(denominator) <= _DEGENERATE:

@@ -51,6 +51,11 @@ What a flat profile does not say: with independent errors (the true flow plus Ga
 noise) the many pixels of a dense flow average the noise out, and the bundle adjustment
 recovers the focal length from a flat profile too; the flag is evidence about real flow,
 whose errors are not independent.
+
+The same search gives the classical flow an epipolar geometry of the right kind where the
+focal length is unknown (:func:`shared_focal_fundamental`): ``F = K(f)^{-T} [t]_x R
+K(f)^{-1}`` at the searched focal length and its pose, a fundamental matrix of six degrees
+of freedom (five of the essential matrix, one focal length) in place of a free one of seven.
 """
 
 from __future__ import annotations
@@ -60,6 +65,7 @@ import dataclasses
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
+from dtvsfm_jax.pose.focal_from_fundamental import cross_matrix, image_centre, size_prior_focal
 from dtvsfm_jax.pose.host_estimator import estimate_and_polish, with_plane_hypotheses
 
 #: The searched focal lengths, in units of the longer image side.
@@ -171,3 +177,31 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
                            chosen.estimate.method, candidates, costs, contrast, False, chosen.hypothesis)
     return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs,
                        contrast, determined, chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)
+
+
+def shared_focal_fundamental(points_r, points_s, image_size: tuple[int, int], config: EssentialEstimatorConfig,
+                             polish_iterations: int, seed: int = 0) -> tuple[np.ndarray | None, int, dict]:
+    """``(F, inliers, flags)``: the fundamental matrix of the searched shared focal length (module docstring).
+
+    For correspondences ``(N, 2)`` of images of ``image_size = (W, H)``, principal point at
+    the image centre: :func:`search_focal` (the plane hypotheses off, so that the pose is the
+    essential matrix's; the size prior where no minimum is bracketed), then
+    ``F = K^{-T} [t]_x R K^{-1}`` (``x_s^T F x_r = 0``, unit Frobenius norm) at its focal
+    length and pose, with its inlier count. ``F`` is None where no searched focal length
+    gave a pose. ``flags``: ``flow_focal`` (pixels) and ``flow_focal_determined`` (the
+    search's ``determined``). This is the classical flow's ``epipolar_fit``
+    (:class:`dtvsfm_jax.flow.classical.ClassicalFlow`), which the pipeline passes where
+    the focal length is unknown.
+    """
+    width, height = image_size
+    centre = image_centre(width, height)
+    search = search_focal(points_r, points_s, centre, image_size, dataclasses.replace(config, homography_hypotheses=False),
+                          polish_iterations, size_prior_focal(width, height), seed)
+    if not search.success:
+        return None, 0, {"flow_focal": None, "flow_focal_determined": False}
+    K_inverse = np.linalg.inv(np.array([[search.focal, 0.0, centre[0]], [0.0, search.focal, centre[1]],
+                                        [0.0, 0.0, 1.0]]))
+    T = search.T_0to1
+    F = K_inverse.T @ cross_matrix(T[:3, 3]) @ T[:3, :3] @ K_inverse
+    return (F / np.linalg.norm(F), int(search.inlier_mask.sum()),
+            {"flow_focal": float(search.focal), "flow_focal_determined": bool(search.determined)})
