@@ -175,6 +175,30 @@ def test_confident_flow_is_accurate_on_a_synthetic_pair(seed):
     assert np.median(error) < 1.0
 
 
+def test_an_epipolar_fit_replaces_the_dense_reestimation_of_F():
+    pair = render_pair(2, SceneConfig(width=160, height=120))
+    K_inverse = np.linalg.inv(pair.K)
+    t, R = pair.T_0to1[:3, 3], pair.T_0to1[:3, :3]
+    t_x = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    true_F = K_inverse.T @ t_x @ R @ K_inverse
+    calls = []
+
+    def ground_truth(points_r, points_s, image_size):
+        calls.append(image_size)
+        return true_F, len(points_r), {"ground_truth_calls": len(calls)}
+
+    prediction = ClassicalFlow()(pair.image_r, pair.image_s, epipolar_fit=ground_truth)
+    passes = ClassicalFlowConfig().densification_passes
+    assert prediction.status == "ok" and calls == [(160, 120)] * (passes + 1)
+    assert prediction.flags["epipolar_fit"] == "ground_truth" and prediction.flags["ground_truth_calls"] == passes + 1
+    # the confidence's epipolar factor is the fit's F: the confident pixels lie on the true epipolar lines
+    confident = prediction.confidence_r >= 0.1
+    grid = np.asarray(pixel_grid(120, 160))
+    distance = sampson_distance(true_F, grid[confident], (grid + prediction.flow_r2s)[confident])
+    assert confident.mean() > 0.3 and np.median(distance) < 0.3
+    assert ClassicalFlow()(pair.image_r, pair.image_s).flags["epipolar_fit"] == "fundamental"
+
+
 def test_pair_without_dense_support_is_reported_unmatched():
     # The same pair passes with the default support and fails when the demanded confident
     # area exceeds what the refined flow reaches (its mean confidence).

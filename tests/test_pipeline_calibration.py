@@ -53,6 +53,39 @@ def test_the_focal_profile_flags_come_from_the_search_and_change_no_estimate(pai
     np.testing.assert_array_equal(flat.K_r, sharp.K_r)
 
 
+def test_the_classical_flow_gets_the_shared_focal_epipolar_fit_only_where_the_focal_is_unknown(pair):
+    shared = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal"})
+    fit = initial_pose.flow_epipolar_fit(None, shared)
+    assert fit.__name__ == "shared_focal"
+    assert initial_pose.flow_epipolar_fit(pair.K, shared) is None  # a given K
+    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, focal_prior=100.0)) is None
+    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, calibrated_flow=False)) is None
+    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, ransac=JAX_RANSAC)) is None
+    assert initial_pose.flow_epipolar_fit(pair.K, PipelineConfig()) is None  # known
+    # the fit is the search's: its focal length on the true correspondences of the pair
+    valid = pair.valid_r
+    rows, cols = np.nonzero(valid)
+    points_r = np.stack([cols, rows], axis=1).astype(np.float64)
+    points_s = points_r + pair.flow_r2s[rows, cols]
+    F, inliers, flags = fit(points_r, points_s, (96, 72))
+    assert inliers > 0.9 * valid.sum() and abs(flags["flow_focal"] / pair.K[0, 0] - 1.0) < 0.02
+
+
+def test_the_pipeline_passes_the_fit_to_its_own_classical_flow_and_not_to_one_passed_in(pair, monkeypatch):
+    from dtvsfm_jax.flow.classical import ClassicalFlow
+
+    calls = []
+    monkeypatch.setattr(ClassicalFlow, "__call__", lambda self, image_r, image_s, epipolar_fit=None: calls.append(
+        epipolar_fit) or NoisyGroundTruthFlow(pair)(image_r, image_s))
+    config = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal", "refinement.iterations": 0})
+    TwoViewSfM(config).run(pair.image_r, pair.image_s)
+    TwoViewSfM(config).run(pair.image_r, pair.image_s, pair.K)
+    TwoViewSfM(dataclasses.replace(config, calibrated_flow=False)).run(pair.image_r, pair.image_s)
+    assert [None if fit is None else fit.__name__ for fit in calls] == ["shared_focal", None, None]
+    TwoViewSfM(config, flow_backend=ClassicalFlow()).run(pair.image_r, pair.image_s)
+    assert calls[-1] is None
+
+
 def test_jax_backend_starts_from_the_focal_prior_and_two_focals_come_back(pair):
     config = replace_fields(PipelineConfig(ransac=JAX_RANSAC), {"wba.calibration": "two_focals",
                                                                 "refinement.iterations": 0, "focal_prior": 100.0})
