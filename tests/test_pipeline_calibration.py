@@ -62,6 +62,8 @@ def test_the_classical_flow_gets_the_shared_focal_epipolar_fit_only_where_the_fo
     assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, calibrated_flow=False)) is None
     assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, ransac=JAX_RANSAC)) is None
     assert initial_pose.flow_epipolar_fit(pair.K, PipelineConfig()) is None  # known
+    two_focals = replace_fields(PipelineConfig(), {"wba.calibration": "two_focals"})
+    assert initial_pose.flow_epipolar_fit(None, two_focals) is None  # seven degrees of freedom, as a free F
     # the fit is the search's: its focal length on the true correspondences of the pair
     valid = pair.valid_r
     rows, cols = np.nonzero(valid)

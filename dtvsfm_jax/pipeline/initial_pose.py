@@ -157,12 +157,15 @@ def _focal_is_given(K_r, config: PipelineConfig) -> bool:
 def flow_epipolar_fit(K_r, config: PipelineConfig):
     """The classical flow's ``epipolar_fit`` for this run, or None (its own free ``F``).
 
-    Where the focal length is unknown and not given (neither ``K_r`` nor
-    ``config.focal_prior``) on the host RANSAC backend, and ``config.calibrated_flow`` is
-    on: :func:`dtvsfm_jax.pose.focal_search.shared_focal_fundamental` with the RANSAC's
-    estimator, polish and seed, named "shared_focal" (the flow's flag ``epipolar_fit``).
+    Where one shared focal length is unknown and not given (``wba.calibration``
+    "shared_focal", neither ``K_r`` nor ``config.focal_prior``) on the host RANSAC backend,
+    and ``config.calibrated_flow`` is on: :func:`dtvsfm_jax.pose.focal_search.shared_focal_fundamental`
+    with the RANSAC's estimator, polish and seed, named "shared_focal" (the flow's flag
+    ``epipolar_fit``). With two unknown focal lengths the cameras have the seven degrees of
+    freedom of a free fundamental matrix, and the flow keeps its own.
     """
-    if not config.calibrated_flow or config.ransac_backend != "opencv" or _focal_is_given(K_r, config):
+    if (not config.calibrated_flow or config.ransac_backend != "opencv" or config.wba.calibration != "shared_focal"
+            or _focal_is_given(K_r, config)):
         return None
     ransac: HostRansacConfig = config.ransac
 

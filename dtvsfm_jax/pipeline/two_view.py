@@ -18,8 +18,8 @@ the result is built by :func:`.result.build_result`.
 Intrinsics: with ``config.wba.calibration == "known"`` (the default) ``K_r`` and ``K_s``
 are required; with "shared_focal" or "two_focals" they are optional (the start of the
 estimate where given; :func:`.initial_pose.starting_intrinsics`) and the result carries
-the estimated ones. Where the focal length is unknown and not given, the classical flow
-the pipeline builds fits its epipolar geometry with one shared focal length
+the estimated ones. Where one shared focal length is unknown and not given, the classical
+flow the pipeline builds fits its epipolar geometry with it
 (``config.calibrated_flow``, :func:`.initial_pose.flow_epipolar_fit`).
 
 Stages timed (``TwoViewResult.timings_ms``): ``flow``; with the host backend ``ransac``
@@ -80,10 +80,10 @@ class TwoViewSfM:
         self._classical_flow_built = False  # a classical flow of its own takes the run's epipolar fit
         if flow_backend is None and config.flow_backend == "classical":
             # imported on use: the configuration imports neither OpenCV nor a flow backend
-            from dtvsfm_jax.flow.classical import ClassicalFlowConfig
+            from dtvsfm_jax.flow.classical import ClassicalFlow, ClassicalFlowConfig
 
             flow_backend = make_flow_backend("classical", config=ClassicalFlowConfig(learned_seeds=config.learned_seeds))
-            self._classical_flow_built = True
+            self._classical_flow_built = isinstance(flow_backend, ClassicalFlow)
         elif flow_backend is None:
             flow_backend = make_flow_backend(config.flow_backend)
         self.flow_backend = flow_backend

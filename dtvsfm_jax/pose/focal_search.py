@@ -42,7 +42,7 @@ or at most 0.05 (``benchmarks/self_calibration.py``): the three flat ones' focal
 were 28 to 73% off, the four sharp ones' 2 to 22% (of the two pairs with no bracketed
 minimum, one ended 34% off, the other 1.4%). That was the flow of a free fundamental
 matrix; on the calibrated flow (:func:`shared_focal_fundamental`, the pipeline's default
-where the focal length is unknown) the flow agrees with its own focal length, and the
+where one shared focal length is unknown) the flow agrees with its own focal length, and the
 profile is sharp around it whether that is right or not (README, "Unknown focal length").
 The bundle adjustment's own test of the focal
 (``WBAResult.focal_observed``: the prior's share of its information) does not see a flat
