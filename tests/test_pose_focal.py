@@ -7,8 +7,8 @@ import pytest
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
-from dtvsfm_jax.pose.focal_search import (CONTRAST_RATIO, MIN_CONTRAST, profile_contrast, search_focal,
-                                         shared_focal_fundamental)
+from dtvsfm_jax.pose.focal_search import (CONTRAST_RATIO, FIT_POINTS, MIN_CONTRAST, profile_contrast,
+                                         search_focal, shared_focal_fundamental)
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
 
 
@@ -92,6 +92,10 @@ def test_shared_focal_fundamental_is_the_searched_focal_cameras_F():
     K_found = camera(flags["flow_focal"], image_centre(640, 480))
     singular = np.linalg.svd(K_found.T @ F @ K_found, compute_uv=False)
     assert singular[1] == pytest.approx(singular[0], rel=1e-6) and singular[2] < 1e-6 * singular[0]
+    # more correspondences than FIT_POINTS: the search runs on a subset of them, and finds the same
+    p_r, p_s = correspondences(K, K, R, t, 4 * FIT_POINTS, rng, noise_px=0.3, outliers=400)
+    _, inliers, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, polish_iterations=30, seed=0)
+    assert flags["flow_focal"] == pytest.approx(540.0, rel=0.03) and 0.85 * FIT_POINTS < inliers <= 0.95 * FIT_POINTS
     # too few correspondences for any essential matrix: no F
     assert shared_focal_fundamental(p_r[:3], p_s[:3], (640, 480), config, 30)[0] is None
 

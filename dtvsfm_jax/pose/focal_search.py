@@ -183,15 +183,21 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
                        contrast, determined, chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)
 
 
+#: :func:`shared_focal_fundamental` searches on a random subset of at most this many correspondences. On the
+#: ScanNet sample's dense correspondences 1000 gave the focal lengths of 3000 within 1.5% at 60 to 80% of the time.
+FIT_POINTS = 1000
+
+
 def shared_focal_fundamental(points_r, points_s, image_size: tuple[int, int], config: EssentialEstimatorConfig,
                              polish_iterations: int, seed: int = 0) -> tuple[np.ndarray | None, int, dict]:
     """``(F, inliers, flags)``: the fundamental matrix of the searched shared focal length (module docstring).
 
     For correspondences ``(N, 2)`` of images of ``image_size = (W, H)``, principal point at
-    the image centre: :func:`search_focal` (the plane hypotheses off, so that the pose is the
+    the image centre: :func:`search_focal` on at most :data:`FIT_POINTS` of them (drawn with
+    ``numpy.random.default_rng(seed)``; the plane hypotheses off, so that the pose is the
     essential matrix's; the size prior where no minimum is bracketed), then
     ``F = K^{-T} [t]_x R K^{-1}`` (``x_s^T F x_r = 0``, unit Frobenius norm) at its focal
-    length and pose, with its inlier count. ``F`` is None where no searched focal length
+    length and pose, with its inlier count among the searched subset. ``F`` is None where no searched focal length
     gave a pose. ``flags``: ``flow_focal`` (pixels) and ``flow_focal_determined`` (the
     search's ``determined``). This is the classical flow's ``epipolar_fit``
     (:class:`dtvsfm_jax.flow.classical.ClassicalFlow`), which the pipeline passes where
@@ -199,6 +205,9 @@ def shared_focal_fundamental(points_r, points_s, image_size: tuple[int, int], co
     """
     width, height = image_size
     centre = image_centre(width, height)
+    if len(points_r) > FIT_POINTS:
+        subset = np.sort(np.random.default_rng(seed).choice(len(points_r), FIT_POINTS, replace=False))
+        points_r, points_s = np.asarray(points_r)[subset], np.asarray(points_s)[subset]
     search = search_focal(points_r, points_s, centre, image_size, dataclasses.replace(config, homography_hypotheses=False),
                           polish_iterations, size_prior_focal(width, height), seed)
     if not search.success:
