@@ -184,7 +184,8 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
 
 
 #: :func:`shared_focal_fundamental` searches on a random subset of at most this many correspondences. On the
-#: ScanNet sample's dense correspondences 1000 gave the focal lengths of 3000 within 1.5% at 60 to 80% of the time.
+#: ScanNet sample's dense correspondences one search on 1000 gave the focal length of one on 3000 within 1.5%, in
+#: 60 to 85% of the time; inside the flow's passes the sample moves the outcome more (README, "Unknown focal length").
 FIT_POINTS = 1000
 
 
