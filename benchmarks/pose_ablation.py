@@ -5,7 +5,9 @@
 
 On (a) held-out synthetic pairs and (b) the ScanNet sample at 640x480 (when its folder
 exists), the flow of every pair is computed once (classical backend by default) and the
-post-flow stages are run in every configuration of the table:
+post-flow stages are run in every configuration of the table (the classical flow with the
+epipolar fit of the pair's known intrinsics, as the pipeline computes it:
+:func:`dtvsfm_jax.pipeline.initial_pose.flow_epipolar_fit`; one flow for every row):
 
 * RANSAC on the forward flow with the confidence mask (the initial pose alone);
 * WBA on the forward flow with the mask RANSAC / confidence / confidence + RANSAC;
@@ -64,9 +66,11 @@ from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.evaluation.sift_baseline import SiftBaselineConfig, SiftEssentialBaseline
 from dtvsfm_jax.evaluation.xfeat_baseline import XFeatBaselineConfig, XFeatEssentialBaseline
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
+from dtvsfm_jax.flow.classical import ClassicalFlow
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
+from dtvsfm_jax.pipeline.initial_pose import flow_epipolar_fit
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
@@ -133,8 +137,10 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     backend = make_flow_backend(backend_name)
     flows, flow_ms = [], []
     for sample in samples:
+        fit = flow_epipolar_fit(sample.K_r, sample.K_s, base) if isinstance(backend, ClassicalFlow) else None
         start = time.perf_counter()
-        flows.append(backend(sample.image_r, sample.image_s))
+        flows.append(backend(sample.image_r, sample.image_s) if fit is None
+                     else backend(sample.image_r, sample.image_s, epipolar_fit=fit))
         flow_ms.append(1000 * (time.perf_counter() - start))
     failure = (FAILED_ERROR_DEG, FAILED_ERROR_DEG)
     rows = []

@@ -12,6 +12,7 @@ from dtvsfm_jax.pipeline import initial_pose
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import JAX_RANSAC, replace_fields
+from dtvsfm_jax.pose.calibrated_fundamental import fundamental_from_pose
 
 
 @pytest.fixture(scope="module")
@@ -53,24 +54,29 @@ def test_the_focal_profile_flags_come_from_the_search_and_change_no_estimate(pai
     np.testing.assert_array_equal(flat.K_r, sharp.K_r)
 
 
-def test_the_classical_flow_gets_the_shared_focal_epipolar_fit_only_where_the_focal_is_unknown(pair):
+def test_the_classical_flow_gets_the_epipolar_fit_of_the_cameras_degrees_of_freedom(pair):
     shared = replace_fields(PipelineConfig(), {"wba.calibration": "shared_focal"})
-    fit = initial_pose.flow_epipolar_fit(None, shared)
+    fit = initial_pose.flow_epipolar_fit(None, None, shared)
     assert fit.__name__ == "shared_focal"
-    assert initial_pose.flow_epipolar_fit(pair.K, shared) is None  # a given K
-    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, focal_prior=100.0)) is None
-    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, calibrated_flow=False)) is None
-    assert initial_pose.flow_epipolar_fit(None, dataclasses.replace(shared, ransac=JAX_RANSAC)) is None
-    assert initial_pose.flow_epipolar_fit(pair.K, PipelineConfig()) is None  # known
+    assert initial_pose.flow_epipolar_fit(pair.K, pair.K, shared) is None  # a given starting K
+    assert initial_pose.flow_epipolar_fit(None, None, dataclasses.replace(shared, focal_prior=100.0)) is None
+    assert initial_pose.flow_epipolar_fit(None, None, dataclasses.replace(shared, calibrated_flow=False)) is None
+    assert initial_pose.flow_epipolar_fit(None, None, dataclasses.replace(shared, ransac=JAX_RANSAC)) is None
     two_focals = replace_fields(PipelineConfig(), {"wba.calibration": "two_focals"})
-    assert initial_pose.flow_epipolar_fit(None, two_focals) is None  # seven degrees of freedom, as a free F
-    # the fit is the search's: its focal length on the true correspondences of the pair
-    valid = pair.valid_r
-    rows, cols = np.nonzero(valid)
+    assert initial_pose.flow_epipolar_fit(None, None, two_focals) is None  # seven degrees of freedom, as a free F
+    known = initial_pose.flow_epipolar_fit(pair.K, pair.K, PipelineConfig())
+    assert known.__name__ == "essential"
+    assert initial_pose.flow_epipolar_fit(pair.K, pair.K, dataclasses.replace(PipelineConfig(),
+                                                                                calibrated_flow=False)) is None
+    # both fits on the true correspondences of the pair: the shared one finds the focal length, the known one the pose
+    rows, cols = np.nonzero(pair.valid_r)
     points_r = np.stack([cols, rows], axis=1).astype(np.float64)
     points_s = points_r + pair.flow_r2s[rows, cols]
-    F, inliers, flags = fit(points_r, points_s, (96, 72))
-    assert inliers > 0.9 * valid.sum() and abs(flags["flow_focal"] / pair.K[0, 0] - 1.0) < 0.02
+    _, inliers, flags = fit(points_r, points_s, (96, 72))
+    assert inliers > 0.9 * min(len(points_r), 1000) and abs(flags["flow_focal"] / pair.K[0, 0] - 1.0) < 0.02
+    F, inliers, _ = known(points_r, points_s, (96, 72))
+    true_F = fundamental_from_pose(pair.K, pair.K, pair.T_0to1)
+    assert inliers > 0.9 * len(points_r) and min(np.linalg.norm(F - true_F), np.linalg.norm(F + true_F)) < 0.01
 
 
 def test_the_pipeline_passes_the_fit_to_its_own_classical_flow_and_not_to_one_passed_in(pair, monkeypatch):
@@ -83,7 +89,8 @@ def test_the_pipeline_passes_the_fit_to_its_own_classical_flow_and_not_to_one_pa
     TwoViewSfM(config).run(pair.image_r, pair.image_s)
     TwoViewSfM(config).run(pair.image_r, pair.image_s, pair.K)
     TwoViewSfM(dataclasses.replace(config, calibrated_flow=False)).run(pair.image_r, pair.image_s)
-    assert [None if fit is None else fit.__name__ for fit in calls] == ["shared_focal", None, None]
+    TwoViewSfM(replace_fields(config, {"wba.calibration": "known"})).run(pair.image_r, pair.image_s, pair.K)
+    assert [None if fit is None else fit.__name__ for fit in calls] == ["shared_focal", None, None, "essential"]
     TwoViewSfM(config, flow_backend=ClassicalFlow()).run(pair.image_r, pair.image_s)
     assert calls[-1] is None
 

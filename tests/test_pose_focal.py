@@ -7,8 +7,7 @@ import pytest
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
-from dtvsfm_jax.pose.focal_search import (CONTRAST_RATIO, FIT_POINTS, MIN_CONTRAST, profile_contrast,
-                                         search_focal, shared_focal_fundamental)
+from dtvsfm_jax.pose.focal_search import CONTRAST_RATIO, MIN_CONTRAST, profile_contrast, search_focal
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
 
 
@@ -71,33 +70,6 @@ def test_focal_search_finds_the_focal_of_least_msac_cost_and_its_pose():
     p_r, p_s = correspondences(K_wide, K_wide, R, t, 600, rng, noise_px=0.1)
     edge = search_focal(p_r, p_s, K[:2, 2], (640, 480), config, 30, 768.0, 0)
     assert not edge.bracketed and edge.focal == 768.0 and edge.costs[0] == edge.costs.min()
-
-
-def test_shared_focal_fundamental_is_the_searched_focal_cameras_F():
-    rng = np.random.default_rng(7)
-    K = camera(540.0, image_centre(640, 480))
-    R, t = cv2.Rodrigues(np.array([0.05, -0.35, 0.04]))[0], np.array([0.85, -0.1, 0.3])
-    p_r, p_s = correspondences(K, K, R, t, 600, rng, noise_px=0.3, outliers=60)
-    config = EssentialEstimatorConfig(method="usac_magsac")
-    F, inliers, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, polish_iterations=30, seed=0)
-    assert flags["flow_focal"] == pytest.approx(540.0, rel=0.03) and flags["flow_focal_determined"]
-    assert 520 <= inliers <= 540  # the 540 correct of 600
-    assert np.linalg.norm(F) == pytest.approx(1.0)
-    # F x_r is the epipolar line in the source image; the correct correspondences lie on it
-    lines = np.concatenate([p_r, np.ones((600, 1))], axis=1) @ F.T
-    distance = np.abs(np.sum(lines * np.concatenate([p_s, np.ones((600, 1))], axis=1), axis=1)) / np.linalg.norm(
-        lines[:, :2], axis=1)
-    assert np.median(distance[60:]) < 0.5 and np.median(distance[:60]) > 5.0
-    # it is an essential matrix of the searched focal length: two equal singular values, one zero
-    K_found = camera(flags["flow_focal"], image_centre(640, 480))
-    singular = np.linalg.svd(K_found.T @ F @ K_found, compute_uv=False)
-    assert singular[1] == pytest.approx(singular[0], rel=1e-6) and singular[2] < 1e-6 * singular[0]
-    # more correspondences than FIT_POINTS: the search runs on a subset of them, and finds the same
-    p_r, p_s = correspondences(K, K, R, t, 4 * FIT_POINTS, rng, noise_px=0.3, outliers=400)
-    _, inliers, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, polish_iterations=30, seed=0)
-    assert flags["flow_focal"] == pytest.approx(540.0, rel=0.03) and 0.85 * FIT_POINTS < inliers <= 0.95 * FIT_POINTS
-    # too few correspondences for any essential matrix: no F
-    assert shared_focal_fundamental(p_r[:3], p_s[:3], (640, 480), config, 30)[0] is None
 
 
 def test_profile_contrast_is_the_smaller_rise_a_fifth_either_side_in_log_focal():

@@ -57,8 +57,8 @@ PIPELINE_OPTIONS = (
                    "classical flow: seeds from ASIFT matches alone, without the ALIKED + LightGlue matches",
                    value=False),
     PipelineOption("--no-calibrated-flow", "calibrated_flow",
-                   "classical flow with an unknown focal length: a free fundamental matrix instead of the "
-                   "shared-focal epipolar geometry", value=False),
+                   "classical flow: a free fundamental matrix instead of the cameras' epipolar geometry (the "
+                   "essential matrix of the intrinsics, or one unknown shared focal length)", value=False),
     PipelineOption("--depth-source", "depth_source",
                    "depth of the outputs: the bundle adjustment's or the depth network's", DEPTH_SOURCES),
     PipelineOption("--ransac-method", {"opencv": "ransac.estimator.method"},

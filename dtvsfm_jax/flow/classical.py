@@ -43,13 +43,14 @@ The epipolar fit. Steps 4 and 5 select and score every dense pixel by its agreem
 ``F``, so the confident flow fits the final ``F`` closely, more closely than it fits the
 true geometry: on the ScanNet sample's 640x480 pairs the confident correspondences lie a
 median 0.1 to 0.35 px from one fitted fundamental matrix, and 0.7 to 4 px from the
-ground-truth pose's. A free ``F`` has seven degrees of freedom; where the focal length is
-unknown the cameras have six (the essential matrix's five and one shared focal length),
-and the seventh, fitted to the flow's errors, carries a focal length the flow then agrees
-with. ``ClassicalFlow()(image_r, image_s, epipolar_fit=fit)`` replaces the re-estimation
+ground-truth pose's. A free ``F`` has seven degrees of freedom; calibrated cameras have
+five (the essential matrix), two of one unknown focal length six, and the rest, fitted to
+the flow's errors, is geometry the flow then agrees with (with an unknown focal length,
+a wrong focal length). ``ClassicalFlow()(image_r, image_s, epipolar_fit=fit)`` replaces the re-estimation
 of steps 4 and 5 by ``fit(points_r, points_s, (W, H)) -> (F or None, inliers, flags)``
-(the pipeline passes :func:`dtvsfm_jax.pose.focal_search.shared_focal_fundamental` where
-the focal length is unknown; the flow itself imports no pose estimator). The seeds'
+(the pipeline passes one of :mod:`dtvsfm_jax.pose.calibrated_fundamental`: the essential
+matrix of known intrinsics, or the search of one unknown shared focal length; the flow
+itself imports no pose estimator). The seeds'
 ``F`` of step 1 stays a free one. The fit's flags of the last re-estimation join the
 prediction's, with ``epipolar_fit`` ("fundamental" or the fit's name).
 

@@ -184,11 +184,11 @@ class PipelineConfig:
         length (pixels of the images as given to the pipeline) to start from and centre
         the weak focal prior on; None: the given intrinsics', or else estimated from the
         correspondences (:mod:`.initial_pose`). An error where K is known.
-      calibrated_flow: where one shared focal length is unknown and not given
-        (``wba.calibration`` "shared_focal"), the classical flow the pipeline builds fits
-        its epipolar geometry with that focal length
-        (:func:`.initial_pose.flow_epipolar_fit`) instead of a free fundamental matrix;
-        no effect otherwise, or on a flow backend passed in.
+      calibrated_flow: the classical flow the pipeline builds fits its epipolar geometry
+        with the cameras' degrees of freedom (the essential matrix of known intrinsics,
+        or one unknown shared focal length; :func:`.initial_pose.flow_epipolar_fit`)
+        instead of a free fundamental matrix; no effect on a flow backend passed in or
+        with the JAX RANSAC backend.
     """
 
     flow_backend: str = "classical"

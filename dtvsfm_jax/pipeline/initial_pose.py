@@ -30,10 +30,10 @@ mask is that pose's at that focal length. With a focal length given it runs as w
 known intrinsics, at that focal length. The JAX backend has no focal search: its
 starting focal length is the given one or the size prior 1.2 max(W, H), where it runs its
 essential-matrix RANSAC and polish. The bundle adjustment then refines the focal lengths
-(:mod:`dtvsfm_jax.wba.calibration`). With the host backend and no focal length given, the
-classical flow's own epipolar geometry is already that of a shared focal length
-(:func:`flow_epipolar_fit`), so the correspondences the search sees do not carry the
-focal length of a free fundamental matrix.
+(:mod:`dtvsfm_jax.wba.calibration`). With the host backend the classical flow's own
+epipolar geometry already has the cameras' degrees of freedom (:func:`flow_epipolar_fit`),
+so the correspondences the search sees do not carry the focal length of a free
+fundamental matrix.
 
 Sparse matches travel as :class:`SparseMatches` padded with zero-weight entries to a
 multiple of :data:`SPARSE_BUCKET` (:func:`padded_sparse_matches`), so that pairs with
@@ -53,7 +53,8 @@ from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences
 from dtvsfm_jax.pipeline.config import HostRansacConfig, PipelineConfig
 from dtvsfm_jax.pipeline.correspondences import sample_grid_correspondences, sample_grid_jax
 from dtvsfm_jax.pose.focal_from_fundamental import bougnoux_focals, image_centre, size_prior_focal
-from dtvsfm_jax.pose.focal_search import search_focal, shared_focal_fundamental
+from dtvsfm_jax.pose.calibrated_fundamental import essential_fundamental, shared_focal_fundamental
+from dtvsfm_jax.pose.focal_search import search_focal
 from dtvsfm_jax.pose.fundamental_estimator import estimate_fundamental_opencv
 from dtvsfm_jax.pose.host_estimator import estimate_and_polish
 from dtvsfm_jax.pose.ransac import RansacConfig, estimate_essential_ransac
@@ -154,20 +155,35 @@ def _focal_is_given(K_r, config: PipelineConfig) -> bool:
     return config.wba.calibration == "known" or K_r is not None or config.focal_prior is not None
 
 
-def flow_epipolar_fit(K_r, config: PipelineConfig):
-    """The classical flow's ``epipolar_fit`` for this run, or None (its own free ``F``).
+def flow_epipolar_fit(K_r, K_s, config: PipelineConfig):
+    """The classical flow's ``epipolar_fit`` for this run (:mod:`dtvsfm_jax.pose.calibrated_fundamental`), or None.
 
-    Where one shared focal length is unknown and not given (``wba.calibration``
-    "shared_focal", neither ``K_r`` nor ``config.focal_prior``) on the host RANSAC backend,
-    and ``config.calibrated_flow`` is on: :func:`dtvsfm_jax.pose.focal_search.shared_focal_fundamental`
-    with the RANSAC's estimator, polish and seed, named "shared_focal" (the flow's flag
-    ``epipolar_fit``). With two unknown focal lengths the cameras have the seven degrees of
-    freedom of a free fundamental matrix, and the flow keeps its own.
+    With ``config.calibrated_flow`` on and the host RANSAC backend, the flow's epipolar
+    geometry has the cameras' degrees of freedom:
+
+    - ``wba.calibration`` "known": the essential matrix at ``K_r``, ``K_s`` with the
+      RANSAC's estimator (its plane hypotheses included), polish and seed, named "essential";
+    - "shared_focal" with neither ``K_r`` nor ``config.focal_prior`` given: the shared-focal
+      search, named "shared_focal";
+    - otherwise None, the flow's own free ``F``: with two unknown focal lengths the cameras
+      have a free ``F``'s seven degrees of freedom, and a given starting focal length is
+      one the bundle adjustment is to move.
+
+    The name is the flow's flag ``epipolar_fit``.
     """
-    if (not config.calibrated_flow or config.ransac_backend != "opencv" or config.wba.calibration != "shared_focal"
-            or _focal_is_given(K_r, config)):
+    if not config.calibrated_flow or config.ransac_backend != "opencv":
         return None
     ransac: HostRansacConfig = config.ransac
+    if config.wba.calibration == "known":
+        K_r, K_s = np.asarray(K_r, np.float64), np.asarray(K_s, np.float64)
+
+        def essential(points_r, points_s, image_size):
+            return essential_fundamental(points_r, points_s, K_r, K_s, ransac.estimator, ransac.polish_iterations,
+                                         config.seed)
+
+        return essential
+    if config.wba.calibration != "shared_focal" or _focal_is_given(K_r, config):
+        return None
 
     def shared_focal(points_r, points_s, image_size):
         return shared_focal_fundamental(points_r, points_s, image_size, ransac.estimator, ransac.polish_iterations,

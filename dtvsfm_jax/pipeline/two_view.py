@@ -18,9 +18,9 @@ the result is built by :func:`.result.build_result`.
 Intrinsics: with ``config.wba.calibration == "known"`` (the default) ``K_r`` and ``K_s``
 are required; with "shared_focal" or "two_focals" they are optional (the start of the
 estimate where given; :func:`.initial_pose.starting_intrinsics`) and the result carries
-the estimated ones. Where one shared focal length is unknown and not given, the classical
-flow the pipeline builds fits its epipolar geometry with it
-(``config.calibrated_flow``, :func:`.initial_pose.flow_epipolar_fit`).
+the estimated ones. The classical flow the pipeline builds fits its epipolar geometry with
+the cameras' degrees of freedom: the essential matrix of known intrinsics, or one unknown
+shared focal length (``config.calibrated_flow``, :func:`.initial_pose.flow_epipolar_fit`).
 
 Stages timed (``TwoViewResult.timings_ms``): ``flow``; with the host backend ``ransac``
 (sample, estimate, polish) and ``wba_and_refinement`` (mask, WBA, refinement); with the
@@ -109,7 +109,7 @@ class TwoViewSfM:
             K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
         timer = _StageTimer(self.on_stage)
 
-        epipolar_fit = flow_epipolar_fit(K_r, config) if self._classical_flow_built else None
+        epipolar_fit = flow_epipolar_fit(K_r, K_s, config) if self._classical_flow_built else None
         with timer.stage("flow"):
             prediction = (self.flow_backend(image_r, image_s) if epipolar_fit is None
                           else self.flow_backend(image_r, image_s, epipolar_fit=epipolar_fit))

@@ -41,7 +41,7 @@ and to ``f / CONTRAST_RATIO`` (20% either way; the profile linearly interpolated
 or at most 0.05 (``benchmarks/self_calibration.py``): the three flat ones' focal lengths
 were 28 to 73% off, the four sharp ones' 2 to 22% (of the two pairs with no bracketed
 minimum, one ended 34% off, the other 1.4%). That was the flow of a free fundamental
-matrix; on the calibrated flow (:func:`shared_focal_fundamental`, the pipeline's default
+matrix; on the calibrated flow (:mod:`dtvsfm_jax.pose.calibrated_fundamental`, the pipeline's default
 where one shared focal length is unknown) the flow agrees with its own focal length, and the
 profile is sharp around it whether that is right or not (README, "Unknown focal length").
 The bundle adjustment's own test of the focal
@@ -56,10 +56,8 @@ noise) the many pixels of a dense flow average the noise out, and the bundle adj
 recovers the focal length from a flat profile too; the flag is evidence about real flow,
 whose errors are not independent.
 
-The same search gives the classical flow an epipolar geometry of the right kind where the
-focal length is unknown (:func:`shared_focal_fundamental`): ``F = K(f)^{-T} [t]_x R
-K(f)^{-1}`` at the searched focal length and its pose, a fundamental matrix of six degrees
-of freedom (five of the essential matrix, one focal length) in place of a free one of seven.
+The same search gives the classical flow its epipolar geometry where one shared focal
+length is unknown (:func:`dtvsfm_jax.pose.calibrated_fundamental.shared_focal_fundamental`).
 """
 
 from __future__ import annotations
@@ -69,7 +67,6 @@ import dataclasses
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.focal_from_fundamental import cross_matrix, image_centre, size_prior_focal
 from dtvsfm_jax.pose.host_estimator import estimate_and_polish, with_plane_hypotheses
 
 #: The searched focal lengths, in units of the longer image side.
@@ -181,41 +178,3 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
                            chosen.estimate.method, candidates, costs, contrast, False, chosen.hypothesis)
     return FocalSearch(best, chosen.T, chosen.inliers, True, bracketed, chosen.estimate.method, candidates, costs,
                        contrast, determined, chosen.hypothesis, chosen.rival_cost_ratio, chosen.rival_rotation_deg)
-
-
-#: :func:`shared_focal_fundamental` searches on a random subset of at most this many correspondences. On the
-#: ScanNet sample's dense correspondences one search on 1000 gave the focal length of one on 3000 within 1.5%, in
-#: 60 to 85% of the time; inside the flow's passes the sample moves the outcome more (README, "Unknown focal length").
-FIT_POINTS = 1000
-
-
-def shared_focal_fundamental(points_r, points_s, image_size: tuple[int, int], config: EssentialEstimatorConfig,
-                             polish_iterations: int, seed: int = 0) -> tuple[np.ndarray | None, int, dict]:
-    """``(F, inliers, flags)``: the fundamental matrix of the searched shared focal length (module docstring).
-
-    For correspondences ``(N, 2)`` of images of ``image_size = (W, H)``, principal point at
-    the image centre: :func:`search_focal` on at most :data:`FIT_POINTS` of them (drawn with
-    ``numpy.random.default_rng(seed)``; the plane hypotheses off, so that the pose is the
-    essential matrix's; the size prior where no minimum is bracketed), then
-    ``F = K^{-T} [t]_x R K^{-1}`` (``x_s^T F x_r = 0``, unit Frobenius norm) at its focal
-    length and pose, with its inlier count among the searched subset. ``F`` is None where no searched focal length
-    gave a pose. ``flags``: ``flow_focal`` (pixels) and ``flow_focal_determined`` (the
-    search's ``determined``). This is the classical flow's ``epipolar_fit``
-    (:class:`dtvsfm_jax.flow.classical.ClassicalFlow`), which the pipeline passes where
-    the focal length is unknown.
-    """
-    width, height = image_size
-    centre = image_centre(width, height)
-    if len(points_r) > FIT_POINTS:
-        subset = np.sort(np.random.default_rng(seed).choice(len(points_r), FIT_POINTS, replace=False))
-        points_r, points_s = np.asarray(points_r)[subset], np.asarray(points_s)[subset]
-    search = search_focal(points_r, points_s, centre, image_size, dataclasses.replace(config, homography_hypotheses=False),
-                          polish_iterations, size_prior_focal(width, height), seed)
-    if not search.success:
-        return None, 0, {"flow_focal": None, "flow_focal_determined": False}
-    K_inverse = np.linalg.inv(np.array([[search.focal, 0.0, centre[0]], [0.0, search.focal, centre[1]],
-                                        [0.0, 0.0, 1.0]]))
-    T = search.T_0to1
-    F = K_inverse.T @ cross_matrix(T[:3, 3]) @ T[:3, :3] @ K_inverse
-    return (F / np.linalg.norm(F), int(search.inlier_mask.sum()),
-            {"flow_focal": float(search.focal), "flow_focal_determined": bool(search.determined)})
