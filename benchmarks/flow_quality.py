@@ -8,6 +8,10 @@ Usage::
 from ASIFT matches alone, without the ALIKED + LightGlue matches of the default.
 ``classical_static_lightglue`` is the classical backend with ``learned_adaptive=False``:
 LightGlue without early stopping and point pruning, all nine layers on every keypoint.
+``classical_calibrated`` is the classical backend given each pair's known intrinsics, as the
+pipeline runs it: its dense passes fit the essential matrix of those intrinsics instead of
+a free fundamental matrix (:func:`dtvsfm_jax.pipeline.initial_pose.flow_epipolar_fit`);
+the others see the images alone.
 
 Synthetic (held-out seeds ``HELD_OUT_SEED_START + i``, disjoint from the flow training
 and validation seeds; scene size as in the flow training configuration unless
@@ -56,6 +60,8 @@ from dtvsfm_jax.pose.essential import essential_from_pose, normalise_pixels, sam
 from dtvsfm_jax.flow import make_flow_backend
 from dtvsfm_jax.flow.classical import ClassicalFlowConfig
 from dtvsfm_jax.geometry import pixel_grid
+from dtvsfm_jax.pipeline import PipelineConfig
+from dtvsfm_jax.pipeline.initial_pose import flow_epipolar_fit
 
 #: Confidence at or above which a pixel counts as confident (the issue's threshold).
 CONFIDENCE_THRESHOLD = 0.1
@@ -88,9 +94,22 @@ def area_under(curve: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(x)))
 
 
-def timed(backend, image_r, image_s):
+class CalibratedClassicalFlow:
+    """``classical_calibrated`` (module docstring): the classical flow with the essential-matrix fit of ``K``."""
+
+    takes_intrinsics = True
+
+    def __init__(self):
+        self.flow = make_flow_backend("classical")
+
+    def __call__(self, image_r, image_s, K_r, K_s):
+        return self.flow(image_r, image_s, epipolar_fit=flow_epipolar_fit(K_r, K_s, PipelineConfig()))
+
+
+def timed(backend, image_r, image_s, K_r, K_s):
     start = time.perf_counter()
-    prediction = backend(image_r, image_s)
+    prediction = (backend(image_r, image_s, K_r, K_s) if getattr(backend, "takes_intrinsics", False)
+                  else backend(image_r, image_s))
     return prediction, 1000.0 * (time.perf_counter() - start)
 
 
@@ -98,7 +117,7 @@ def synthetic_quality(backend, pairs) -> tuple[dict, list[float], list[dict]]:
     """EPE and sparsification over both directions of the rendered pairs."""
     epe_all, epe_confident, aucs, oracle_aucs, times, per_pair = [], [], [], [], [], []
     for seed, pair in pairs:
-        prediction, ms = timed(backend, pair.image_r, pair.image_s)
+        prediction, ms = timed(backend, pair.image_r, pair.image_s, pair.K, pair.K)
         times.append(ms)
         for flow, truth, valid, confidence in ((prediction.flow_r2s, pair.flow_r2s, pair.valid_r, prediction.confidence_r),
                                                (prediction.flow_s2r, pair.flow_s2r, pair.valid_s, prediction.confidence_s)):
@@ -136,7 +155,7 @@ def scannet_quality(backend, pairs) -> tuple[dict, list[float], list[dict]]:
     """Epipolar error of the reference-to-source flow under the true pose, pooled over pairs."""
     errors_all, errors_confident, fractions, times, per_pair = [], [], [], [], []
     for name, image_r, image_s, K_r, K_s, T in pairs:
-        prediction, ms = timed(backend, image_r, image_s)
+        prediction, ms = timed(backend, image_r, image_s, K_r, K_s)
         times.append(ms)
         error = ground_truth_sampson_px(K_r, K_s, T, prediction.flow_r2s)
         confident = prediction.confidence_r >= CONFIDENCE_THRESHOLD
@@ -166,11 +185,14 @@ def load_scannet(directory: Path, count: int):
 
 
 def build_backend(name: str):
-    """A registered backend by name, or ``classical_asift_seeds`` / ``classical_static_lightglue`` (module docstring)."""
+    """A registered backend by name, or ``classical_asift_seeds``, ``classical_static_lightglue`` or
+    ``classical_calibrated`` (module docstring)."""
     if name == "classical_asift_seeds":
         return make_flow_backend("classical", config=ClassicalFlowConfig(learned_seeds=False))
     if name == "classical_static_lightglue":
         return make_flow_backend("classical", config=ClassicalFlowConfig(learned_adaptive=False))
+    if name == "classical_calibrated":
+        return CalibratedClassicalFlow()
     return make_flow_backend(name)
 
 

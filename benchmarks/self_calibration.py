@@ -5,8 +5,9 @@
 
 Every pair runs in this process in three modes:
 
-- ``known``: its known intrinsics (``calibration="known"``), on a flow computed once per
-  pair (the classical flow's free fundamental matrix);
+- ``known``: its known intrinsics (``calibration="known"``), with the flow the pipeline
+  computes itself: on the classical flow its epipolar geometry is then the essential
+  matrix of those intrinsics (``calibrated_flow``);
 - ``shared_focal``: the intrinsics withheld (``calibration="shared_focal"``: the principal
   point at the image centre, the focal length started by the focal search of
   :mod:`dtvsfm_jax.pipeline.initial_pose`, whose candidates include Bougnoux's focal
@@ -14,11 +15,12 @@ Every pair runs in this process in three modes:
   search brackets no minimum, and refined by the bundle adjustment), with the flow the
   pipeline computes itself: on the classical flow its epipolar geometry is then that of a
   shared focal length (``calibrated_flow``, :func:`dtvsfm_jax.pipeline.initial_pose.flow_epipolar_fit`);
-- ``shared_focal_free_fundamental``: withheld as well, on the ``known`` mode's flow (a free
-  fundamental matrix; what ``--no-calibrated-flow`` gives).
+- ``shared_focal_free_fundamental``: withheld as well, on a flow computed once per pair
+  without an epipolar fit (a free fundamental matrix; what ``--no-calibrated-flow``
+  gives).
 
-Where the flow is given rather than computed (the synthetic true flow plus noise) the two
-withheld modes run on the same flow and agree. Reported per dataset and mode:
+Where the flow is given rather than computed (the synthetic true flow plus noise) every
+mode runs on that flow, and the two withheld modes agree. Reported per dataset and mode:
 AUC@5/10/20 (percent, SuperGlue's ``pose_auc``, failures at 180 degrees), failures, the
 median time after the flow (the RANSAC, with the focal search where the focal is unknown,
 the WBA and the refinement; each mode runs the first pair once untimed first, so
@@ -77,16 +79,20 @@ def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
                           pair.valid_s.astype(np.float32))
 
 
+#: The modes that compute their own flow where the benchmark's flow is the classical one (module docstring).
+PIPELINE_FLOW_MODES = ("known", "shared_focal")
+
+
 def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_flow: bool) -> dict:
-    """The three modes on every pair (module docstring); ``pipeline_flow``: the ``shared_focal`` mode
-    computes its own classical flow (else it runs on ``flows`` too)."""
+    """The three modes on every pair (module docstring); ``pipeline_flow``: the modes of
+    :data:`PIPELINE_FLOW_MODES` compute their own classical flow (else they run on ``flows`` too)."""
     pipelines = {mode: TwoViewSfM(replace_fields(PipelineConfig(), {"wba.calibration": CALIBRATION[mode]}))
                  for mode in MODES}
 
     def run(mode, sample, flow):
         K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
         pipeline = pipelines[mode]
-        if not (pipeline_flow and mode == "shared_focal"):
+        if not (pipeline_flow and mode in PIPELINE_FLOW_MODES):
             pipeline = TwoViewSfM(pipeline.config, flow_backend=lambda image_r, image_s: flow)
         return pipeline.run(sample.image_r, sample.image_s, *K)
 
@@ -99,7 +105,7 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_f
         for mode in MODES:
             start = time.perf_counter()
             result = run(mode, sample, flow)
-            flow_ms = result.timings_ms.get("flow", 0.0) if pipeline_flow and mode == "shared_focal" else None
+            flow_ms = result.timings_ms.get("flow", 0.0) if pipeline_flow and mode in PIPELINE_FLOW_MODES else None
             entry = {"failed": result.failed, "failure_reason": result.failure_reason,
                      "post_flow_ms": 1000.0 * (time.perf_counter() - start) - (flow_ms or 0.0), "flow_ms": flow_ms}
             if result.failed:

@@ -56,6 +56,8 @@ def test_eval_pairs_writes_the_issue_keys_and_prints_the_table(evaluated):
     assert all(p["learned_seeds"] == "aliked_lightglue" or p["learned_seeds"].startswith("unavailable")
                for p in summary["per_pair"][:2])
     assert all(1 <= p["learned_layers"] <= 9 for p in summary["per_pair"][:2] if p["learned_seeds"] == "aliked_lightglue")
+    # the known intrinsics: the flow's epipolar geometry is their essential matrix
+    assert [p["epipolar_fit"] for p in summary["per_pair"][:2]] == ["essential", "essential"]
     assert summary["config"]["refinement"]["iterations"] == 0 and summary["command"].startswith("dtvsfm")
     assert [(p["name0"], p["name1"]) for p in summary["per_pair"]] == [(r.name0, r.name1) for r in evaluated["records"]]
     table = evaluated["stdout"]

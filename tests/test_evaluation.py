@@ -99,7 +99,7 @@ def test_ambiguous_poses_are_counted_among_the_successes_only():
                 for flags, failed in (({"pose_ambiguous": True, "pose_rival_cost_ratio": 1.01,
                                         "focal_profile_determined": False, "residual_correlation_area": 420.0,
                                         "learned_seeds": "aliked_lightglue", "learned_matches": 120,
-                                        "learned_layers": 6}, False),
+                                        "learned_layers": 6, "epipolar_fit": "essential"}, False),
                                       ({"pose_ambiguous": False, "pose_rival_cost_ratio": 3.5}, False),
                                       ({"pose_ambiguous": True}, True), (None, False))]
     assert [o.pose_ambiguous for o in outcomes] == [True, False, True, None]
@@ -113,7 +113,8 @@ def test_ambiguous_poses_are_counted_among_the_successes_only():
     assert summary["per_pair"][0]["focal_profile_determined"] is False
     assert summary["per_pair"][0]["residual_correlation_area"] == 420.0
     assert summary["per_pair"][0]["learned_seeds"] == "aliked_lightglue" and summary["per_pair"][0]["learned_matches"] == 120
-    assert summary["per_pair"][0]["learned_layers"] == 6
+    assert summary["per_pair"][0]["learned_layers"] == 6 and summary["per_pair"][0]["epipolar_fit"] == "essential"
+    assert summary["per_pair"][1]["epipolar_fit"] is None
 
 
 def test_demon_scoring_divides_the_ground_truth_by_the_baseline():

@@ -27,9 +27,10 @@ depth, ``depth``; each ``per_pair`` entry gives ``name0``, ``name1``, the estima
 the estimate ``focal_r``, ``focal_s`` (pixels of the evaluated images; estimated where the
 calibration is unknown), ``pose_ambiguous``, ``pose_rival_cost_ratio``,
 ``focal_profile_determined``, ``residual_correlation_area``, ``learned_seeds``,
-``learned_matches`` and ``learned_layers`` (the estimate's flags of those names: the last
-three say whether the classical flow's seeds included ALIKED + LightGlue matches, how
-many, and after how many of its layers LightGlue stopped), null where the estimator
+``learned_matches``, ``learned_layers`` and ``epipolar_fit`` (the estimate's flags of
+those names: whether the classical flow's seeds included ALIKED + LightGlue matches, how
+many, after how many of its layers LightGlue stopped, and the epipolar geometry the flow
+fitted: "essential", "shared_focal" or "fundamental"), null where the estimator
 gives none, and, with ground-truth depth, ``depth``.
 Times are wall times of the whole estimator call, the first including jit compilation.
 """
@@ -77,6 +78,7 @@ class PairOutcome:
     learned_seeds: str | None = None
     learned_matches: int | None = None
     learned_layers: int | None = None
+    epipolar_fit: str | None = None
 
     def to_json(self) -> dict:
         entry = {"name0": self.name0, "name1": self.name1, "T_0to1": np.asarray(self.T_0to1, np.float64).tolist(),
@@ -89,7 +91,7 @@ class PairOutcome:
                  "focal_profile_determined": self.focal_profile_determined,
                  "residual_correlation_area": self.residual_correlation_area,
                  "learned_seeds": self.learned_seeds, "learned_matches": self.learned_matches,
-                 "learned_layers": self.learned_layers}
+                 "learned_layers": self.learned_layers, "epipolar_fit": self.epipolar_fit}
         if self.depth is not None:
             entry["depth"] = depth_errors_json(self.depth)
         return entry
@@ -166,7 +168,7 @@ def score_pair(sample: PairSample, timed: TimedEstimate) -> PairOutcome:
                        focal_profile_determined=flags.get("focal_profile_determined"),
                        residual_correlation_area=flags.get("residual_correlation_area"),
                        learned_seeds=flags.get("learned_seeds"), learned_matches=flags.get("learned_matches"),
-                       learned_layers=flags.get("learned_layers"))
+                       learned_layers=flags.get("learned_layers"), epipolar_fit=flags.get("epipolar_fit"))
 
 
 def summarise_pairs(outcomes: Iterable[PairOutcome],
