@@ -203,6 +203,8 @@ def test_pipeline_options_reach_the_config():
     assert not seeds_off.learned_seeds and PipelineConfig().learned_seeds
     assert not two_view.TwoViewSfM(seeds_off).flow_backend.config.learned_seeds
     assert two_view.TwoViewSfM(PipelineConfig()).flow_backend.config.learned_seeds
+    assert not config_from_args(parser.parse_args(["--no-calibrated-flow"])).calibrated_flow
+    assert PipelineConfig().calibrated_flow
     assert config.ransac_backend == "opencv" and config.mask == PipelineConfig().mask
     config = config_from_args(parser.parse_args(["--ransac-backend", "jax", "--ransac-polish-iterations", "7",
                                                  "--wba-iterations", "3", "--gamma", "0.2"]))
