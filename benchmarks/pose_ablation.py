@@ -137,10 +137,10 @@ def run_dataset(samples: list[PairSample], backend_name: str, base: PipelineConf
     backend = make_flow_backend(backend_name)
     flows, flow_ms = [], []
     for sample in samples:
-        fit = flow_epipolar_fit(sample.K_r, sample.K_s, base) if isinstance(backend, ClassicalFlow) else None
+        fit = ({"epipolar_fit": flow_epipolar_fit(sample.K_r, sample.K_s, base)} if isinstance(backend, ClassicalFlow)
+               else {})
         start = time.perf_counter()
-        flows.append(backend(sample.image_r, sample.image_s) if fit is None
-                     else backend(sample.image_r, sample.image_s, epipolar_fit=fit))
+        flows.append(backend(sample.image_r, sample.image_s, **fit))
         flow_ms.append(1000 * (time.perf_counter() - start))
     failure = (FAILED_ERROR_DEG, FAILED_ERROR_DEG)
     rows = []

@@ -86,14 +86,12 @@ PIPELINE_FLOW_MODES = ("known", "shared_focal")
 def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_flow: bool) -> dict:
     """The three modes on every pair (module docstring); ``pipeline_flow``: the modes of
     :data:`PIPELINE_FLOW_MODES` compute their own classical flow (else they run on ``flows`` too)."""
-    pipelines = {mode: TwoViewSfM(replace_fields(PipelineConfig(), {"wba.calibration": CALIBRATION[mode]}))
-                 for mode in MODES}
+    configs = {mode: replace_fields(PipelineConfig(), {"wba.calibration": CALIBRATION[mode]}) for mode in MODES}
+    own_flow = {mode: TwoViewSfM(configs[mode]) for mode in PIPELINE_FLOW_MODES} if pipeline_flow else {}
 
     def run(mode, sample, flow):
         K = (sample.K_r, sample.K_s) if mode == "known" else (None, None)
-        pipeline = pipelines[mode]
-        if not (pipeline_flow and mode in PIPELINE_FLOW_MODES):
-            pipeline = TwoViewSfM(pipeline.config, flow_backend=lambda image_r, image_s: flow)
+        pipeline = own_flow.get(mode) or TwoViewSfM(configs[mode], flow_backend=lambda image_r, image_s: flow)
         return pipeline.run(sample.image_r, sample.image_s, *K)
 
     for mode in MODES:  # compilation, untimed
@@ -105,7 +103,7 @@ def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_f
         for mode in MODES:
             start = time.perf_counter()
             result = run(mode, sample, flow)
-            flow_ms = result.timings_ms.get("flow", 0.0) if pipeline_flow and mode in PIPELINE_FLOW_MODES else None
+            flow_ms = result.timings_ms.get("flow", 0.0) if mode in own_flow else None
             entry = {"failed": result.failed, "failure_reason": result.failure_reason,
                      "post_flow_ms": 1000.0 * (time.perf_counter() - start) - (flow_ms or 0.0), "flow_ms": flow_ms}
             if result.failed:

@@ -30,6 +30,7 @@ from dtvsfm_jax.flow.prewarp_refinement import (
 )
 from dtvsfm_jax.flow.sparse_matching import epipolar_lines, sampson_distance, sampson_distance_to_lines
 from dtvsfm_jax.geometry import pixel_grid
+from dtvsfm_jax.pose.calibrated_fundamental import fundamental_from_pose
 
 SCANNET = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "scannet_sample"
 
@@ -177,10 +178,7 @@ def test_confident_flow_is_accurate_on_a_synthetic_pair(seed):
 
 def test_an_epipolar_fit_replaces_the_dense_reestimation_of_F():
     pair = render_pair(2, SceneConfig(width=160, height=120))
-    K_inverse = np.linalg.inv(pair.K)
-    t, R = pair.T_0to1[:3, 3], pair.T_0to1[:3, :3]
-    t_x = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    true_F = K_inverse.T @ t_x @ R @ K_inverse
+    true_F = fundamental_from_pose(pair.K, pair.K, pair.T_0to1)
     calls = []
 
     def ground_truth(points_r, points_s, image_size):

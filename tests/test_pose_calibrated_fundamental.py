@@ -5,20 +5,14 @@ import numpy as np
 import pytest
 
 from test_pose_focal import camera, correspondences
+from dtvsfm_jax.flow.sparse_matching import sampson_distance
 from dtvsfm_jax.pose.calibrated_fundamental import (FIT_POINTS, essential_fundamental, fundamental_from_pose,
                                                     shared_focal_fundamental)
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.focal_from_fundamental import image_centre
 
 
-def point_line_distance(F, p_r, p_s):
-    """Distance (pixels) of ``p_s`` from the epipolar line ``F p_r``."""
-    lines = np.concatenate([p_r, np.ones((len(p_r), 1))], axis=1) @ F.T
-    return np.abs(np.sum(lines * np.concatenate([p_s, np.ones((len(p_s), 1))], axis=1), axis=1)) / np.linalg.norm(
-        lines[:, :2], axis=1)
-
-
-def test_fundamental_from_pose_maps_a_point_to_its_epipolar_line():
+def test_fundamental_from_pose_is_satisfied_by_the_pose_s_correspondences():
     rng = np.random.default_rng(3)
     K_r, K_s = camera(500.0, (300.0, 250.0)), camera(620.0, (330.0, 230.0))
     R, t = cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0], np.array([0.5, 0.1, -0.2])
@@ -26,8 +20,8 @@ def test_fundamental_from_pose_maps_a_point_to_its_epipolar_line():
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     F = fundamental_from_pose(K_r, K_s, T)
-    assert np.linalg.norm(F) == pytest.approx(1.0) and np.max(point_line_distance(F, p_r, p_s)) < 1e-9
-    assert np.median(point_line_distance(fundamental_from_pose(K_s, K_r, T), p_r, p_s)) > 1.0  # the intrinsics' order
+    assert np.linalg.norm(F) == pytest.approx(1.0) and np.max(sampson_distance(F, p_r, p_s)) < 1e-9
+    assert np.median(sampson_distance(fundamental_from_pose(K_s, K_r, T), p_r, p_s)) > 1.0  # the intrinsics' order
 
 
 def test_essential_fundamental_is_the_polished_pose_at_the_known_intrinsics():
@@ -38,7 +32,7 @@ def test_essential_fundamental_is_the_polished_pose_at_the_known_intrinsics():
     config = EssentialEstimatorConfig()
     F, inliers, flags = essential_fundamental(p_r, p_s, K, K, config, polish_iterations=30, seed=0)
     assert flags["flow_pose_hypothesis"] in ("essential", "homography") and 520 <= inliers <= 540
-    distance = point_line_distance(F, p_r, p_s)
+    distance = sampson_distance(F, p_r, p_s)
     assert np.median(distance[60:]) < 0.5 and np.median(distance[:60]) > 5.0
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t / np.linalg.norm(t)
@@ -58,10 +52,8 @@ def test_shared_focal_fundamental_is_the_searched_focal_cameras_F():
     assert flags["flow_focal"] == pytest.approx(540.0, rel=0.03) and flags["flow_focal_determined"]
     assert 520 <= inliers <= 540  # the 540 correct of 600
     assert np.linalg.norm(F) == pytest.approx(1.0)
-    # F x_r is the epipolar line in the source image; the correct correspondences lie on it
-    lines = np.concatenate([p_r, np.ones((600, 1))], axis=1) @ F.T
-    distance = np.abs(np.sum(lines * np.concatenate([p_s, np.ones((600, 1))], axis=1), axis=1)) / np.linalg.norm(
-        lines[:, :2], axis=1)
+    # the correct correspondences satisfy x_s^T F x_r = 0, the outliers do not
+    distance = sampson_distance(F, p_r, p_s)
     assert np.median(distance[60:]) < 0.5 and np.median(distance[:60]) > 5.0
     # it is an essential matrix of the searched focal length: two equal singular values, one zero
     K_found = camera(flags["flow_focal"], image_centre(640, 480))

@@ -41,9 +41,9 @@ flow. The dense re-estimation of ``F`` never replaces a missing seed ``F``.
 
 The epipolar fit. Steps 4 and 5 select and score every dense pixel by its agreement with
 ``F``, so the confident flow fits the final ``F`` closely, more closely than it fits the
-true geometry: on the ScanNet sample's 640x480 pairs the confident correspondences lie a
-median 0.1 to 0.35 px from one fitted fundamental matrix, and 0.7 to 4 px from the
-ground-truth pose's. A free ``F`` has seven degrees of freedom; calibrated cameras have
+true geometry: in a development analysis of the ScanNet sample's 640x480 pairs the
+confident correspondences lay a median 0.1 to 0.35 px from one fitted fundamental matrix,
+and 0.7 to 4 px from the ground-truth pose's. A free ``F`` has seven degrees of freedom; calibrated cameras have
 five (the essential matrix), two of one unknown focal length six, and the rest, fitted to
 the flow's errors, is geometry the flow then agrees with (with an unknown focal length,
 a wrong focal length). ``ClassicalFlow()(image_r, image_s, epipolar_fit=fit)`` replaces the re-estimation

@@ -109,10 +109,9 @@ class TwoViewSfM:
             K_r, K_s = check_intrinsics(K_r, "K_r"), check_intrinsics(K_s, "K_s")
         timer = _StageTimer(self.on_stage)
 
-        epipolar_fit = flow_epipolar_fit(K_r, K_s, config) if self._classical_flow_built else None
+        fit = {"epipolar_fit": flow_epipolar_fit(K_r, K_s, config)} if self._classical_flow_built else {}
         with timer.stage("flow"):
-            prediction = (self.flow_backend(image_r, image_s) if epipolar_fit is None
-                          else self.flow_backend(image_r, image_s, epipolar_fit=epipolar_fit))
+            prediction = self.flow_backend(image_r, image_s, **fit)
         flow = DenseFlow.of(prediction)
         sparse_matches = prediction.sparse if config.use_sparse_matches else None
         sparse = padded_sparse_matches(sparse_matches)

@@ -10,9 +10,10 @@ cameras of known intrinsics have five (the essential matrix), two of one unknown
 length (principal point known) six. The classical flow selects and scores its dense pixels
 by their agreement with a fundamental matrix it re-estimates from them
 (:mod:`dtvsfm_jax.flow.classical`); a free one fits the flow's errors with the degrees of
-freedom the cameras do not have, and the flow then agrees with that fit (on the ScanNet
-sample its confident correspondences lay a median 0.1 to 0.35 px from one fitted ``F`` and
-0.7 to 4 px from the ground-truth pose's; README, "Unknown focal length"). The fits here
+freedom the cameras do not have, and the flow then agrees with that fit (in a development
+analysis of the ScanNet sample its confident correspondences lay a median 0.1 to 0.35 px
+from one fitted ``F`` and 0.7 to 4 px from the ground-truth pose's; README, "Unknown focal
+length"). The fits here
 give the flow an ``F`` of the cameras' kind instead; the pipeline passes them
 (:func:`dtvsfm_jax.pipeline.initial_pose.flow_epipolar_fit`):
 
