@@ -294,15 +294,21 @@ def test_depths_the_flow_cannot_tell_from_infinity_are_not_determined(x64):
 
 def test_depth_determined_is_the_parallax_test_and_excludes_clamped_depths(x64):
     """Three sites straight ahead of the reference camera, a baseline of 1 along x, f = 100: the
-    parallax is f / Z (100, 10, 0.5 px at Z = 1, 10, 200); the first is held at the lower clamp."""
+    parallax is f / Z (100, 10, 0.5 px at Z = 1, 10, 200); the first is held at the lower clamp,
+    the fourth an ulp above it in float32 (as a rescaling to |t| = 1 leaves a clamped depth)."""
     K = jnp.asarray([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
     T = jnp.eye(4).at[0, 3].set(1.0)
-    sites = tuple(jnp.full(3, 50.0) for _ in range(4))
-    depth = jnp.asarray([DEFAULT.min_depth, 10.0, 200.0])
-    direction = Direction(T, K, K, sites, jnp.ones(3), depth, False, DEFAULT.min_depth)
-    np.testing.assert_allclose(translational_parallax(direction)[1:], [10.0, 0.5], rtol=1e-12)
-    np.testing.assert_array_equal(depth_determined(direction, 1.0), [False, True, False])
-    np.testing.assert_array_equal(depth_determined(direction, 0.4), [False, True, True])
+    sites = tuple(jnp.full(4, 50.0) for _ in range(4))
+    above_clamp = float(np.nextafter(np.float32(DEFAULT.min_depth), np.float32(1.0)))
+    depth = jnp.asarray([DEFAULT.min_depth, 10.0, 200.0, above_clamp])
+    direction = Direction(T, K, K, sites, jnp.ones(4), depth, False, DEFAULT.min_depth)
+    np.testing.assert_allclose(translational_parallax(direction)[1:3], [10.0, 0.5], rtol=1e-12)
+    np.testing.assert_array_equal(depth_determined(direction, 1.0), [False, True, False, False])
+    np.testing.assert_array_equal(depth_determined(direction, 0.4), [False, True, True, False])
+    # a depth 1% above the clamp is the solve's
+    direction = Direction(T, K, K, sites, jnp.ones(4), depth.at[3].set(1.01 * DEFAULT.min_depth), False,
+                          DEFAULT.min_depth)
+    assert bool(depth_determined(direction, 1.0)[3])
 
 
 def test_pure_rotation_determines_no_depth():

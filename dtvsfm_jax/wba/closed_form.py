@@ -279,6 +279,10 @@ def translational_parallax(direction: Direction):
     return jnp.sqrt((u - u_rot) ** 2 + (v - v_rot) ** 2)
 
 
+#: Relative distance from ``min_depth`` within which a depth counts as held at the clamp (:func:`depth_determined`).
+CLAMP_TOLERANCE = 1e-3
+
+
 def depth_determined(direction: Direction, min_site_parallax_px):
     """Per site, whether the flow determines its depth: ``|pi(A Z m + c) - pi(A Z m)| >= min_site_parallax_px``.
 
@@ -290,11 +294,15 @@ def depth_determined(direction: Direction, min_site_parallax_px):
     Such sites are where the solve lets depths run off (their cost falls as ``Z -> inf``
     when the flow points slightly "beyond infinity"); their depth is reported as unknown.
     Nor is a site behind camera ``b``, one whose depth is not finite, or one held at the
-    lower clamp ``min_depth`` (a bound the solve ran into, not a minimum of the cost).
+    lower clamp ``min_depth`` (a bound the solve ran into, not a minimum of the cost): a
+    depth within a relative :data:`CLAMP_TOLERANCE` of it, as the rescalings to ``|t| = 1``
+    between refinement rounds move a clamped depth by an ulp or two (on a synthetic pair
+    at 192x144, three pixels next to the epipole came out at ``1.0000001e-4`` and counted
+    as known).
     """
     _, _, _, X = _camera_points(direction)
     in_front = X[2] > direction.min_depth
-    free = jnp.isfinite(direction.depth) & (direction.depth > direction.min_depth)
+    free = jnp.isfinite(direction.depth) & (direction.depth > direction.min_depth * (1.0 + CLAMP_TOLERANCE))
     return (translational_parallax(direction) >= min_site_parallax_px) & in_front & free
 
 
