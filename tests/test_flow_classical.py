@@ -179,19 +179,16 @@ def test_confident_flow_is_accurate_on_a_synthetic_pair(seed):
 def test_an_epipolar_fit_replaces_the_dense_reestimation_of_F():
     pair = render_pair(2, SceneConfig(width=160, height=120))
     true_F = fundamental_from_pose(pair.K, pair.K, pair.T_0to1)
-    calls, current = [], []
+    calls = []
 
-    def ground_truth(points_r, points_s, image_size, fundamental):
+    def ground_truth(points_r, points_s, image_size):
         calls.append(image_size)
-        current.append(fundamental)
         return true_F, len(points_r), {"ground_truth_calls": len(calls)}
 
     prediction = ClassicalFlow()(pair.image_r, pair.image_s, epipolar_fit=ground_truth)
     passes = ClassicalFlowConfig().densification_passes
     assert prediction.status == "ok" and calls == [(160, 120)] * (passes + 1)
     assert prediction.flags["epipolar_fit"] == "ground_truth" and prediction.flags["ground_truth_calls"] == passes + 1
-    # each call gets the F the flow holds: the seeds' own at first, then the fit's
-    assert not np.array_equal(current[0], true_F) and all(np.array_equal(F, true_F) for F in current[1:])
     # the confidence's epipolar factor is the fit's F: the confident pixels lie on the true epipolar lines
     confident = prediction.confidence_r >= 0.1
     grid = np.asarray(pixel_grid(120, 160))

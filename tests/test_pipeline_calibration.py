@@ -72,9 +72,9 @@ def test_the_classical_flow_gets_the_epipolar_fit_of_the_cameras_degrees_of_free
     rows, cols = np.nonzero(pair.valid_r)
     points_r = np.stack([cols, rows], axis=1).astype(np.float64)
     points_s = points_r + pair.flow_r2s[rows, cols]
-    _, inliers, flags = fit(points_r, points_s, (96, 72), None)
+    _, inliers, flags = fit(points_r, points_s, (96, 72))
     assert inliers > 0.9 * min(len(points_r), 1000) and abs(flags["flow_focal"] / pair.K[0, 0] - 1.0) < 0.02
-    F, inliers, _ = known(points_r, points_s, (96, 72), None)
+    F, inliers, _ = known(points_r, points_s, (96, 72))
     true_F = fundamental_from_pose(pair.K, pair.K, pair.T_0to1)
     assert inliers > 0.9 * len(points_r) and min(np.linalg.norm(F - true_F), np.linalg.norm(F + true_F)) < 0.01
 

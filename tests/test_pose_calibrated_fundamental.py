@@ -7,7 +7,7 @@ import pytest
 from test_pose_focal import camera, correspondences
 from dtvsfm_jax.flow.sparse_matching import sampson_distance
 from dtvsfm_jax.pose.calibrated_fundamental import (FIT_POINTS, essential_fundamental, fundamental_from_pose,
-                                                    pose_from_fundamental, shared_focal_fundamental)
+                                                    shared_focal_fundamental)
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.focal_from_fundamental import image_centre
 
@@ -65,49 +65,3 @@ def test_shared_focal_fundamental_is_the_searched_focal_cameras_F():
     assert flags["flow_focal"] == pytest.approx(540.0, rel=0.03) and 0.85 * FIT_POINTS < inliers <= 0.95 * FIT_POINTS
     # too few correspondences for any essential matrix: no F
     assert shared_focal_fundamental(p_r[:3], p_s[:3], (640, 480), config, 30)[0] is None
-
-
-def test_pose_from_fundamental_inverts_fundamental_from_pose():
-    rng = np.random.default_rng(9)
-    K_r, K_s = camera(480.0, (320.0, 240.0)), camera(610.0, (300.0, 260.0))
-    for _ in range(4):
-        R, t = cv2.Rodrigues(rng.normal(size=3) * 0.2)[0], rng.normal(size=3)
-        t[2] = abs(t[2])  # keep the points of correspondences() in front of both cameras
-        p_r, p_s = correspondences(K_r, K_s, R, t, 40, rng)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t / np.linalg.norm(t)
-        F = fundamental_from_pose(K_r, K_s, T)
-        for sign in (1.0, -1.0):  # F's sign does not matter: cheirality picks t's
-            np.testing.assert_allclose(pose_from_fundamental(sign * F, K_r, K_s, p_r, p_s), T, atol=1e-6)
-
-
-def test_the_fits_keep_the_previous_F_where_its_pose_costs_less():
-    """A one-sample RANSAC on 40% outliers misses the pose: the true previous F is kept, a wrong one is not."""
-    rng = np.random.default_rng(11)
-    K = camera(520.0, image_centre(640, 480))
-    R, t = cv2.Rodrigues(np.array([0.06, -0.25, 0.03]))[0], np.array([0.8, 0.1, 0.3])
-    p_r, p_s = correspondences(K, K, R, t, 400, rng, noise_px=0.3, outliers=160)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t / np.linalg.norm(t)
-    true_F = fundamental_from_pose(K, K, T)
-    T_wrong = np.eye(4)
-    T_wrong[:3, :3], T_wrong[:3, 3] = cv2.Rodrigues(np.array([0.3, 0.2, -0.2]))[0] @ R, [0.1, 0.95, -0.3]
-    wrong_F = fundamental_from_pose(K, K, T_wrong)
-    config = EssentialEstimatorConfig(max_iterations=1, homography_hypotheses=False)
-    apart = lambda F: min(np.linalg.norm(F - true_F), np.linalg.norm(F + true_F))  # noqa: E731
-
-    missed, inliers, flags = essential_fundamental(p_r, p_s, K, K, config, 3, 0)
-    assert flags["flow_pose_hypothesis"] == "essential" and apart(missed) > 0.02 and inliers < 100
-    F, inliers, flags = essential_fundamental(p_r, p_s, K, K, config, 3, 0, previous=true_F)
-    assert flags["flow_pose_hypothesis"] == "previous" and apart(F) < 1e-3 and inliers == 240
-    F, _, flags = essential_fundamental(p_r, p_s, K, K, config, 3, 0, previous=wrong_F)
-    assert flags["flow_pose_hypothesis"] == "essential" and np.array_equal(F, missed)
-
-    missed, inliers, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, 3, 0)
-    assert flags["flow_pose_hypothesis"] == "essential" and apart(missed) > 0.02 and inliers < 100
-    F, inliers, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, 3, 0, previous=true_F)
-    # the previous F's focal length is Bougnoux's, exact for the F of one shared focal length
-    assert flags["flow_pose_hypothesis"] == "previous" and flags["flow_focal"] == pytest.approx(520.0, rel=1e-6)
-    assert apart(F) < 1e-3 and inliers == 240 and not flags["flow_focal_determined"]
-    F, _, flags = shared_focal_fundamental(p_r, p_s, (640, 480), config, 3, 0, previous=wrong_F)
-    assert flags["flow_pose_hypothesis"] == "essential" and np.array_equal(F, missed)

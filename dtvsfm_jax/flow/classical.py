@@ -47,11 +47,10 @@ and 0.7 to 4 px from the ground-truth pose's. A free ``F`` has seven degrees of 
 five (the essential matrix), two of one unknown focal length six, and the rest, fitted to
 the flow's errors, is geometry the flow then agrees with (with an unknown focal length,
 a wrong focal length). ``ClassicalFlow()(image_r, image_s, epipolar_fit=fit)`` replaces the re-estimation
-of steps 4 and 5 by ``fit(points_r, points_s, (W, H), F_current) -> (F or None, inliers, flags)``
+of steps 4 and 5 by ``fit(points_r, points_s, (W, H)) -> (F or None, inliers, flags)``
 (the pipeline passes one of :mod:`dtvsfm_jax.pose.calibrated_fundamental`: the essential
 matrix of known intrinsics, or the search of one unknown shared focal length; the flow
-itself imports no pose estimator; ``F_current`` is the ``F`` the flow holds, the seeds'
-before the first dense pass, which those fits keep where it fits the new pixels better). The seeds'
+itself imports no pose estimator). The seeds'
 ``F`` of step 1 stays a free one. The fit's flags of the last re-estimation join the
 prediction's, with ``epipolar_fit`` ("fundamental" or the fit's name).
 
@@ -78,9 +77,9 @@ from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinement, PrewarpRefinem
 from dtvsfm_jax.flow.sparse_matching import SparseMatchingConfig, estimate_fundamental, match_and_verify
 from dtvsfm_jax.validation import check_image_pair
 
-#: ``fit(points_r (N, 2), points_s (N, 2), (W, H), F_current (3, 3)) -> (F (3, 3) or None, inlier count,
-#: flags)``, the re-estimation of ``F`` a caller may pass (module docstring).
-EpipolarFit = Callable[[np.ndarray, np.ndarray, tuple[int, int], np.ndarray], tuple[np.ndarray | None, int, dict]]
+#: ``fit(points_r (N, 2), points_s (N, 2), (W, H)) -> (F (3, 3) or None, inlier count, flags)``, the
+#: re-estimation of ``F`` a caller may pass (module docstring).
+EpipolarFit = Callable[[np.ndarray, np.ndarray, tuple[int, int]], tuple[np.ndarray | None, int, dict]]
 
 #: Fixed seed of the random subsets of dense pixels (results are deterministic).
 SUBSET_SEED = 0
@@ -225,8 +224,7 @@ class ClassicalFlow:
                                epipolar_fit: EpipolarFit | None = None, flags: dict | None = None) -> np.ndarray:
         """``F`` from confident dense pixels (epipolar factor left out), else ``fundamental``.
 
-        By MAGSAC++, or by ``epipolar_fit`` where given, which also gets ``fundamental`` (its
-        flags then update ``flags``).
+        By MAGSAC++, or by ``epipolar_fit`` where given (its flags then update ``flags``).
         The new estimate is kept when it has at least as many inliers as the seed
         verification demands.
         """
@@ -235,7 +233,7 @@ class ClassicalFlow:
         if epipolar_fit is None:
             refined, inliers, _ = estimate_fundamental(points_r, points_s, self.config.matching)
         else:
-            refined, inliers, fit_flags = epipolar_fit(points_r, points_s, gray_r.shape[::-1], fundamental)
+            refined, inliers, fit_flags = epipolar_fit(points_r, points_s, gray_r.shape[::-1])
             if flags is not None:
                 flags.update(fit_flags)
         keep = refined is not None and np.sum(inliers) >= self.config.matching.min_verified

@@ -177,17 +177,17 @@ def flow_epipolar_fit(K_r, K_s, config: PipelineConfig):
     if config.wba.calibration == "known":
         K_r, K_s = np.asarray(K_r, np.float64), np.asarray(K_s, np.float64)
 
-        def essential(points_r, points_s, image_size, previous):
+        def essential(points_r, points_s, image_size):
             return essential_fundamental(points_r, points_s, K_r, K_s, ransac.estimator, ransac.polish_iterations,
-                                         config.seed, previous)
+                                         config.seed)
 
         return essential
     if config.wba.calibration != "shared_focal" or _focal_is_given(K_r, config):
         return None
 
-    def shared_focal(points_r, points_s, image_size, previous):
+    def shared_focal(points_r, points_s, image_size):
         return shared_focal_fundamental(points_r, points_s, image_size, ransac.estimator, ransac.polish_iterations,
-                                        config.seed, previous)
+                                        config.seed)
 
     return shared_focal
 
