@@ -1,7 +1,5 @@
 """Tests of the OpenCV relative-pose estimator (pose.host_estimator)."""
 
-import dataclasses
-
 import cv2
 import numpy as np
 import pytest
@@ -10,7 +8,6 @@ from dtvsfm_jax.data.synthetic_correspondences import CorrespondenceSceneConfig,
 from dtvsfm_jax.errors import InputError
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
 from dtvsfm_jax.pose.host_estimator import estimate_relative_pose_opencv
-from dtvsfm_jax.pose.polish import polish_relative_pose
 from dtvsfm_jax.metrics.pose import pose_error
 
 
@@ -179,39 +176,3 @@ def test_poselib_without_a_pose_is_a_failure_not_nan():
                                            config=EssentialEstimatorConfig(method="poselib", threshold_px=0.01))
     assert not result.success and "poselib found no pose" in result.message
     np.testing.assert_array_equal(result.T_0to1, np.eye(4))
-
-
-def test_the_competing_estimator_s_pose_replaces_a_costlier_one_and_is_a_rival_otherwise(scene, monkeypatch):
-    """RANSAC made to return a pose 20 deg off: MAGSAC++'s polished pose costs less and is kept; the
-    other way round the RANSAC's stays. The loser is one of the solutions the rivals are ranked among
-    (here the only one: the plane hypotheses give none)."""
-    from dtvsfm_jax.pose import host_estimator
-
-    wrong = np.array(scene.T_0to1, np.float64)
-    wrong[:3, :3] = cv2.Rodrigues(np.array([0.35, 0.0, 0.0]))[0] @ wrong[:3, :3]  # 20 deg of rotation off
-    wrong[:3, 3] /= np.linalg.norm(wrong[:3, 3])
-    original = host_estimator.estimate_relative_pose_opencv
-
-    def estimator_with_a_wrong(wrong_method):
-        def estimate(points_r, points_s, K_r, K_s, weights=None, config=EssentialEstimatorConfig()):
-            result = original(points_r, points_s, K_r, K_s, weights, config)
-            return dataclasses.replace(result, T_0to1=wrong) if config.method == wrong_method else result
-        return estimate
-
-    arguments = (scene.points_r, scene.points_s, scene.K_r, scene.K_s)
-    monkeypatch.setattr(host_estimator, "homography_pose_candidates", lambda *args: [])
-    for wrong_method, kept_method in (("ransac", "usac_magsac"), ("usac_magsac", "ransac")):
-        monkeypatch.setattr(host_estimator, "estimate_relative_pose_opencv", estimator_with_a_wrong(wrong_method))
-        polished = host_estimator.estimate_and_polish(*arguments, EssentialEstimatorConfig(), 3)
-        assert polished.estimate.method == kept_method and float(pose_error(polished.T, scene.T_0to1).pose) < 1.0
-        # the loser, more than 5 deg away, is the rival (the plane hypotheses left out)
-        _, _, wrong_cost = polish_relative_pose(wrong, *arguments, 1.0, 3)
-        assert polished.rival_cost_ratio == pytest.approx(wrong_cost / polished.cost, rel=1e-6)
-        assert polished.rival_cost_ratio > 1.5
-        assert 15.0 < polished.rival_rotation_deg < 25.0
-    # without the competing estimator the RANSAC's wrong pose is all there is
-    monkeypatch.setattr(host_estimator, "estimate_relative_pose_opencv", estimator_with_a_wrong("ransac"))
-    alone = host_estimator.estimate_and_polish(*arguments, EssentialEstimatorConfig(competing_method=None), 3)
-    assert alone.estimate.method == "ransac" and float(pose_error(alone.T, scene.T_0to1).pose) > 10.0
-    with pytest.raises(InputError, match="competing method"):
-        EssentialEstimatorConfig(competing_method="magic")

@@ -42,13 +42,6 @@ class EssentialEstimatorConfig:
     :data:`~dtvsfm_jax.pose.host_estimator.DISTINCT_ROTATION_DEG` from it) reaches an MSAC
     cost below this many times its own: the correspondences then do not tell two poses
     apart (:attr:`~dtvsfm_jax.pose.host_estimator.PolishedEstimate.rival_cost_ratio`).
-    ``competing_method`` (an OpenCV method, or None): where the estimate is polished, this
-    estimator also runs on the same correspondences, and its polished pose replaces the
-    first's where its MSAC cost is lower. OpenCV's RANSAC stops once its best sample's
-    inlier share makes a better one unlikely, and on accurate dense correspondences a
-    wrong pose can have 95 % of them inside the threshold; MAGSAC++ scores its samples
-    differently and fails on other inputs (module docstring of
-    :mod:`~dtvsfm_jax.pose.host_estimator`).
     """
 
     method: str = "ransac"
@@ -59,16 +52,12 @@ class EssentialEstimatorConfig:
     min_points: int = MINIMAL_POINTS
     homography_hypotheses: bool = True
     ambiguous_cost_ratio: float = 1.25
-    competing_method: str | None = "usac_magsac"
 
     def __post_init__(self):
         if self.method not in ESTIMATOR_METHODS:
             raise InputError(f"unknown essential-matrix method {self.method!r}; choose from {ESTIMATOR_METHODS}")
         if self.fallback_method is not None and self.fallback_method not in OPENCV_METHOD_NAMES:
             raise InputError(f"unknown fallback method {self.fallback_method!r}; "
-                             f"choose from {OPENCV_METHOD_NAMES} or None")
-        if self.competing_method is not None and self.competing_method not in OPENCV_METHOD_NAMES:
-            raise InputError(f"unknown competing method {self.competing_method!r}; "
                              f"choose from {OPENCV_METHOD_NAMES} or None")
         if not self.ambiguous_cost_ratio >= 1.0:
             raise InputError(f"ambiguous_cost_ratio must be at least 1, got {self.ambiguous_cost_ratio}")

@@ -23,11 +23,10 @@ flow of indoor scenes the fundamental-matrix RANSAC fits a poorly constrained ``
 dominant plane leaves it nearly degenerate, and the formula is sensitive to errors in
 ``F`` and to the principal point), while the essential-matrix RANSAC at each candidate
 uses the five-point solver, which a plane does not defeat. The profile is that of the
-essential matrix's one estimator alone; where ``config.homography_hypotheses`` is set, the
-dominant plane's poses (:mod:`dtvsfm_jax.pose.homography_hypotheses`), and where
-``config.competing_method`` is, the competing estimator's pose, compete with it only at
-the chosen focal length (the full :func:`~dtvsfm_jax.pose.host_estimator.estimate_and_polish`
-there), so that the profile stays one smooth function of ``f``. The search is no guarantee
+essential matrix alone; where ``config.homography_hypotheses`` is set, the dominant
+plane's poses compete with it only at the chosen focal length
+(:mod:`dtvsfm_jax.pose.homography_hypotheses`), so that the profile stays one smooth
+function of ``f``. The search is no guarantee
 either: where the rotation is small the profile ``C(f)`` is flat and noise decides its
 minimum; the bundle adjustment then refines the start
 (:mod:`dtvsfm_jax.wba.calibration`).
@@ -68,7 +67,7 @@ import dataclasses
 import numpy as np
 
 from dtvsfm_jax.pose.estimator_config import EssentialEstimatorConfig
-from dtvsfm_jax.pose.host_estimator import estimate_and_polish
+from dtvsfm_jax.pose.host_estimator import estimate_and_polish, with_plane_hypotheses
 
 #: The searched focal lengths, in units of the longer image side.
 SEARCH_RANGE = (0.4, 2.8)
@@ -142,7 +141,7 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     grid = np.geomspace(low, high, SEARCH_POINTS)
     extra = [f for f in extra_candidates if np.isfinite(f) and low <= f <= high]
     tried = {}  # focal length -> PolishedEstimate
-    profile_config = dataclasses.replace(config, homography_hypotheses=False, competing_method=None)
+    profile_config = dataclasses.replace(config, homography_hypotheses=False)
 
     def intrinsics(focal: float) -> np.ndarray:
         return np.array([[focal, 0.0, principal[0]], [0.0, focal, principal[1]], [0.0, 0.0, 1.0]])
@@ -169,9 +168,9 @@ def search_focal(points_r, points_s, principal, image_size: tuple[int, int], con
     costs = np.array([tried[f].cost for f in candidates])
     best = float(candidates[np.argmin(costs)]) if bracketed else float(fallback)
     chosen = tried[best]
-    if config.homography_hypotheses or config.competing_method is not None:
-        chosen = estimate_and_polish(points_r, points_s, intrinsics(best), intrinsics(best), config,
-                                     polish_iterations, seed)
+    if config.homography_hypotheses:
+        chosen = with_plane_hypotheses(chosen, points_r, points_s, intrinsics(best), intrinsics(best), config,
+                                       polish_iterations, seed)
     contrast = profile_contrast(candidates, costs, best) if bracketed else 0.0
     determined = bracketed and contrast >= MIN_CONTRAST
     if not np.isfinite(chosen.cost):

@@ -37,27 +37,14 @@ failure, as for OpenCV.
 
 :func:`estimate_and_polish` is the estimate followed by the MSAC polish of
 :mod:`dtvsfm_jax.pose.polish`, with the polished pose's MSAC cost; with
-``competing_method`` a second estimator's polished pose competes with it, the lower cost
-kept; with ``homography_hypotheses`` it also polishes the poses of the dominant plane's
-homography (:mod:`dtvsfm_jax.pose.homography_hypotheses`, the essential matrix's
-ambiguity on planar scenes); one that is another solution of lower cost replaces the
-estimator's pose.
-
-Why a competing estimator. OpenCV's RANSAC stops when its best sample's inlier share
-makes a better sample unlikely (``confidence``): with 97 % inliers after a handful of
-samples. On the classical flow's dense correspondences of small images, which lie a
-median 0.07 px from the true epipolar lines, poses 5 deg of rotation and 40 deg of
-translation direction off still had 95 % of them inside the 1 px threshold, so the
-RANSAC kept the first such pose, and the polish stayed in its basin (in a development
-trace on a synthetic pair at 192x144, one dense pass of the flow's essential fit: 2846
-inliers against the true pose's 2977). USAC_MAGSAC found the true pose there and missed it
-on the next pass's correspondences, where the RANSAC found it. Both run on the same
-correspondences, so the comparison of their polished costs is not biased towards either.
+``homography_hypotheses`` it also polishes the poses of the dominant plane's homography
+(:mod:`dtvsfm_jax.pose.homography_hypotheses`, the essential matrix's ambiguity on planar
+scenes); one that is another solution of lower cost replaces the estimator's pose.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import cv2
@@ -293,39 +280,22 @@ def estimate_and_polish(points_r, points_s, K_r, K_s, config: EssentialEstimator
     seed keeps that true of builds whose RANSAC draws from it). With
     ``config.homography_hypotheses`` the dominant plane's poses then compete with the
     polished pose (:func:`with_plane_hypotheses`, its RANSAC seeded with ``seed``). Only a
-    successful estimate is polished: where the estimator fails, so does this. With
-    ``config.competing_method`` that estimator (seeded alike, no fallback) runs too where
-    the first succeeded, and the lower polished cost wins (module docstring); the other,
-    where it succeeded, is one of the solutions :func:`with_plane_hypotheses` ranks the
-    rivals among.
+    successful estimate is polished: where the estimator fails, so does this.
     """
-    def polished_estimate(method_config):
-        cv2.setRNGSeed(int(seed))
-        estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=method_config)
-        if not estimate.success:
-            return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
-        T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
-                                                iterations)
-        return PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
-
-    polished = polished_estimate(config)
-    if not np.isfinite(polished.cost):
-        return polished
-    others = []
-    if config.competing_method is not None and config.competing_method != polished.estimate.method:
-        competing = polished_estimate(replace(config, method=config.competing_method, fallback_method=None))
-        if competing.cost < polished.cost:
-            polished, competing = competing, polished
-        if np.isfinite(competing.cost):
-            others.append(competing)
+    cv2.setRNGSeed(int(seed))
+    estimate = estimate_relative_pose_opencv(points_r, points_s, K_r, K_s, config=config)
+    if not estimate.success:
+        return PolishedEstimate(estimate, estimate.T_0to1, estimate.inlier_mask, float("inf"))
+    T, inliers, cost = polish_relative_pose(estimate.T_0to1, points_r, points_s, K_r, K_s, config.threshold_px,
+                                            iterations)
+    polished = PolishedEstimate(estimate, T, inliers if iterations > 0 else estimate.inlier_mask, cost)
     if not config.homography_hypotheses:
         return polished
-    return with_plane_hypotheses(polished, points_r, points_s, K_r, K_s, config, iterations, seed, others)
+    return with_plane_hypotheses(polished, points_r, points_s, K_r, K_s, config, iterations, seed)
 
 
 def with_plane_hypotheses(polished: PolishedEstimate, points_r, points_s, K_r, K_s,
-                          config: EssentialEstimatorConfig, iterations: int, seed: int = 0,
-                          others: list[PolishedEstimate] = ()) -> PolishedEstimate:
+                          config: EssentialEstimatorConfig, iterations: int, seed: int = 0) -> PolishedEstimate:
     """``polished``, or a pose of the correspondences' dominant plane that replaces it.
 
     The plane's poses
@@ -336,20 +306,19 @@ def with_plane_hypotheses(polished: PolishedEstimate, points_r, points_s, K_r, K
     that polishes into ``polished``'s neighbourhood is the same solution refined from
     another start: the sample's cost then ranks two nearby poses by noise, and the bundle
     adjustment refines either. The solutions distinct from the returned one give its
-    :attr:`PolishedEstimate.rival_cost_ratio`, and so do ``others``, polished solutions
-    that already lost to ``polished`` (the competing estimator's). A failed ``polished``
-    (infinite cost) is returned as it is.
+    :attr:`PolishedEstimate.rival_cost_ratio`. A failed ``polished`` (infinite cost) is
+    returned as it is.
     """
     if not np.isfinite(polished.cost):
         return polished
-    solutions = [polished, *others]
+    solutions = [polished]
     for candidate in homography_pose_candidates(points_r, points_s, K_r, K_s, config.threshold_px, config.confidence,
                                                 config.max_iterations, seed):
         T, inliers, cost = polish_relative_pose(candidate, points_r, points_s, K_r, K_s, config.threshold_px,
                                                 iterations)
         solutions.append(PolishedEstimate(polished.estimate, T, inliers, cost, "homography"))
     best = polished
-    for solution in solutions[1 + len(others):]:
+    for solution in solutions[1:]:
         if solution.cost < best.cost and rotation_apart_deg(solution.T, polished.T) > DISTINCT_ROTATION_DEG:
             best = solution
     rivals = [(solution.cost, apart) for solution in solutions
