@@ -144,7 +144,20 @@ def refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterati
     return solution.x.globals.R, solution.x.globals.t, 2.0 * solution.cost
 
 
-_refine_jit = CachedProgram(refine_pose_sampson, "refine_pose_sampson", static_argnames=("iterations",))
+def _polish_pixels(R, t, pixels_r, pixels_s, K_r, K_s, weights, threshold_px, iterations: int):
+    """Normalise, :func:`refine_pose_sampson` (``iterations > 0``), and the squared Sampson errors: one program.
+
+    Returns ``(R, t, error_sq (N,))``. One compiled call, so that the host's polish (run
+    dozens of times per pair by the focal search and the flow's epipolar fits) pays one
+    dispatch instead of the hundred small ones of the normalisation and the errors.
+    """
+    x_r, x_s = normalise_pixels(K_r, pixels_r), normalise_pixels(K_s, pixels_s)
+    if iterations > 0:
+        R, t, _ = refine_pose_sampson(R, t, x_r, x_s, K_r, K_s, weights, threshold_px, iterations)
+    return R, t, sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s)
+
+
+_polish_jit = CachedProgram(_polish_pixels, "polish_pixels", static_argnames=("iterations",))
 
 
 def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: float, iterations: int):
@@ -168,13 +181,13 @@ def polish_relative_pose(T_0to1, points_r, points_s, K_r, K_s, threshold_px: flo
     pad = lambda points: np.concatenate([points, np.zeros((size - count, 2), np.float32)])  # noqa: E731
     weights = np.zeros(size, np.float32)
     weights[:count] = 1.0
-    K_r, K_s = jnp.asarray(K_r, jnp.float32), jnp.asarray(K_s, jnp.float32)
-    x_r, x_s = normalise_pixels(K_r, jnp.asarray(pad(points_r))), normalise_pixels(K_s, jnp.asarray(pad(points_s)))
     T = np.array(T_0to1, np.float64)
-    R, t = jnp.asarray(T[:3, :3], jnp.float32), jnp.asarray(T[:3, 3], jnp.float32)
+    R, t, error_sq = jax.device_get(_polish_jit(
+        T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32), pad(points_r), pad(points_s),
+        np.asarray(K_r, np.float32), np.asarray(K_s, np.float32), weights, np.float32(threshold_px),
+        iterations=iterations))
     if iterations > 0:
-        R, t, _ = _refine_jit(R, t, x_r, x_s, K_r, K_s, jnp.asarray(weights), threshold_px, iterations=iterations)
         T[:3, :3], T[:3, 3] = np.asarray(R, np.float64), np.asarray(t, np.float64)
-    error_sq = np.asarray(sampson_error_px(essential_from_pose(R, t), x_r, x_s, K_r, K_s))[:count]
+    error_sq = np.asarray(error_sq)[:count]
     return T, error_sq < threshold_px ** 2, float(np.sum(np.minimum(error_sq, threshold_px ** 2)))
 
