@@ -1,7 +1,7 @@
 """Self-calibration: the pipeline with the intrinsics withheld (one focal length estimated) against known K.
 
 ``python benchmarks/self_calibration.py --json PATH [--quick] [--scannet DIR] [--synthetic-pairs N]
-[--only synthetic|scannet]``
+[--only synthetic|scannet] [--seed S]``
 
 Every pair runs in this process in three modes:
 
@@ -39,7 +39,10 @@ classical flow), and (b) synthetic pairs at 192x144
 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from :data:`SYNTHETIC_SEED0`) with
 two flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
 where the pixel is seen by the other view), and the classical flow. ``--quick``: 3
-synthetic pairs and the first 2 ScanNet pairs.
+synthetic pairs and the first 2 ScanNet pairs. ``--seed``: the pipeline's seed
+(``PipelineConfig.seed``: OpenCV's generator before each RANSAC, and the random subsets of
+the shared-focal fit of :mod:`dtvsfm_jax.pose.calibrated_fundamental`), so that runs with
+different seeds show how far the figures move with the sample alone.
 """
 
 from __future__ import annotations
@@ -83,10 +86,12 @@ def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
 PIPELINE_FLOW_MODES = ("known", "shared_focal")
 
 
-def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_flow: bool) -> dict:
+def run_pairs(samples: list[PairSample], flows: list[FlowPrediction], pipeline_flow: bool, seed: int) -> dict:
     """The three modes on every pair (module docstring); ``pipeline_flow``: the modes of
-    :data:`PIPELINE_FLOW_MODES` compute their own classical flow (else they run on ``flows`` too)."""
-    configs = {mode: replace_fields(PipelineConfig(), {"wba.calibration": CALIBRATION[mode]}) for mode in MODES}
+    :data:`PIPELINE_FLOW_MODES` compute their own classical flow (else they run on ``flows`` too);
+    ``seed``: ``PipelineConfig.seed``."""
+    configs = {mode: replace_fields(PipelineConfig(seed=seed), {"wba.calibration": CALIBRATION[mode]})
+               for mode in MODES}
     own_flow = {mode: TwoViewSfM(configs[mode]) for mode in PIPELINE_FLOW_MODES} if pipeline_flow else {}
 
     def run(mode, sample, flow):
@@ -162,24 +167,25 @@ def summarise(rows: list[dict]) -> dict:
     return summary
 
 
-def scannet(folder: Path, limit: int | None) -> dict:
+def scannet(folder: Path, limit: int | None, seed: int) -> dict:
     records = read_pairs(folder / "pairs_with_gt.txt")[:limit]
     samples = list(iter_pair_samples(records, folder, resize=(640, 480)))
     backend = make_flow_backend("classical")
     flows = [backend(sample.image_r, sample.image_s) for sample in samples]
-    return run_pairs(samples, flows, pipeline_flow=True)
+    return run_pairs(samples, flows, pipeline_flow=True, seed=seed)
 
 
-def synthetic(count: int) -> dict:
+def synthetic(count: int, seed: int) -> dict:
     pairs = [render_pair(SYNTHETIC_SEED0 + k, SceneConfig(width=SYNTHETIC_SIZE[0], height=SYNTHETIC_SIZE[1]))
              for k in range(count)]
     samples = [PairSample(f"synthetic_{k}_0", f"synthetic_{k}_1", pair.image_r, pair.image_s, pair.K, pair.K,
                           pair.T_0to1) for k, pair in enumerate(pairs)]
     backend = make_flow_backend("classical")
     return {"true_flow_plus_noise": run_pairs(samples, [true_flow_with_noise(pair, SYNTHETIC_SEED0 + k)
-                                                        for k, pair in enumerate(pairs)], pipeline_flow=False),
+                                                        for k, pair in enumerate(pairs)], pipeline_flow=False,
+                                               seed=seed),
             "classical_flow": run_pairs(samples, [backend(sample.image_r, sample.image_s) for sample in samples],
-                                        pipeline_flow=True)}
+                                        pipeline_flow=True, seed=seed)}
 
 
 def _headline(part: dict) -> dict:
@@ -194,13 +200,14 @@ def main() -> None:
     parser.add_argument("--synthetic-pairs", type=int, default=20, help="synthetic pairs without --quick")
     parser.add_argument("--scannet", type=Path, default=DEFAULT_SCANNET, help="ScanNet sample folder")
     parser.add_argument("--only", choices=("synthetic", "scannet"), help="run one of the two datasets")
+    parser.add_argument("--seed", type=int, default=PipelineConfig().seed, help="the pipeline's seed")
     args = parser.parse_args()
     report = {"command": "python " + " ".join(sys.argv)}
     if args.only != "scannet":
-        report["synthetic"] = synthetic(3 if args.quick else args.synthetic_pairs)
+        report["synthetic"] = synthetic(3 if args.quick else args.synthetic_pairs, args.seed)
     if args.only != "synthetic":
         if (args.scannet / "pairs_with_gt.txt").is_file():
-            report["scannet"] = scannet(args.scannet, 2 if args.quick else None)
+            report["scannet"] = scannet(args.scannet, 2 if args.quick else None, args.seed)
         else:
             report["scannet"] = {"skipped": f"no ScanNet sample at {args.scannet} (pairs_with_gt.txt)"}
             print(f"dtvsfm self-calibration benchmark: {report['scannet']['skipped']}: skipped", file=sys.stderr)
