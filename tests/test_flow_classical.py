@@ -1,5 +1,6 @@
 """The classical (weight-free) flow backend and its parts."""
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -28,7 +29,15 @@ from dtvsfm_jax.flow.prewarp_refinement import (
     PrewarpRefinementConfig,
     apply_homography,
 )
-from dtvsfm_jax.flow.sparse_matching import epipolar_lines, sampson_distance, sampson_distance_to_lines
+from dtvsfm_jax.flow import photometric
+from dtvsfm_jax.flow.sparse_matching import (
+    SparseMatchingConfig,
+    epipolar_lines,
+    sampson_distance,
+    sampson_distance_to_lines,
+    sift_candidates,
+    verify,
+)
 from dtvsfm_jax.geometry import pixel_grid
 from dtvsfm_jax.pose.calibrated_fundamental import fundamental_from_pose
 
@@ -99,6 +108,30 @@ def test_float32_lines_give_the_float64_sampson_distance_to_a_thousandth_of_a_pi
     single = sampson_distance_to_lines(F, lines.astype(np.float32), points_s)
     assert exact.dtype == np.float64 and single.dtype == np.float32
     np.testing.assert_allclose(single, exact, rtol=1e-4, atol=1e-3)
+
+
+def test_sift_candidates_and_seeds_are_the_same_in_any_thread():
+    # The FLANN trees draw from OpenCV's per-thread generator (another seed gives other
+    # matches); the classical flow finds the SIFT candidates in a worker thread.
+    pair = render_pair(3, SceneConfig(width=160, height=120))
+    gray_r, gray_s = photometric.to_gray_uint8(pair.image_r), photometric.to_gray_uint8(pair.image_s)
+    config = SparseMatchingConfig()
+    cv2.setRNGSeed(7)
+    expected = sift_candidates(gray_r, gray_s, config)
+    cv2.setRNGSeed(12345)  # this thread's generator elsewhere
+    again = sift_candidates(gray_r, gray_s, config)
+    with ThreadPoolExecutor(max_workers=1) as pool:  # a fresh thread's generator
+        threaded = pool.submit(sift_candidates, gray_r, gray_s, config).result()
+    assert len(expected[0]) > 100
+    for candidates in (again, threaded):
+        np.testing.assert_array_equal(candidates[0], expected[0])
+        np.testing.assert_array_equal(candidates[1], expected[1])
+    seeds = verify([expected], config)
+    cv2.setRNGSeed(7)
+    np.testing.assert_array_equal(verify([threaded], config).fundamental, seeds.fundamental)
+    # The verified seeds fit the true geometry: a median within a pixel of the true epipolar lines.
+    truth = _ground_truth_sampson(pair.K, pair.K, pair.T_0to1, seeds.points_r, seeds.points_s)
+    assert len(seeds.points_r) >= config.min_verified and np.median(truth) < 1.0
 
 
 def test_apply_homography_matches_the_float64_formula_and_sends_the_horizon_far_away():

@@ -14,6 +14,8 @@ Pipeline for an image pair ``(I_r, I_s)`` (8-bit grey for OpenCV):
    ASIFT's alone and the prediction's flags say so (``learned_seeds``). The flags also
    hold ``learned_matches`` (how many), ``learned_layers`` (after how many of its nine
    layers LightGlue stopped) and ``seeds_verified`` (the seeds that ``F`` verified).
+   The SIFT candidates are found in a thread beside the learned ones (OpenCV releases
+   the GIL, XLA runs its own threads); the seeds do not depend on it.
 2. Hypotheses (:mod:`.local_alignment`): the identity and local homographies fitted to
    the seeds.
 3. Dense refinement (:mod:`.prewarp_refinement`): DIS after pre-warping by each
@@ -61,6 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import jax
@@ -74,7 +77,7 @@ from dtvsfm_jax.flow.base import FlowPrediction, SparseCorrespondences
 from dtvsfm_jax.flow.confidence import ConfidenceConfig, confidence_factors
 from dtvsfm_jax.flow.local_alignment import LocalAlignmentConfig, alignment_hypotheses
 from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinement, PrewarpRefinementConfig
-from dtvsfm_jax.flow.sparse_matching import SparseMatchingConfig, estimate_fundamental, match_and_verify
+from dtvsfm_jax.flow.sparse_matching import SparseMatchingConfig, estimate_fundamental, sift_candidates, verify
 from dtvsfm_jax.validation import check_image_pair
 
 #: ``fit(points_r (N, 2), points_s (N, 2), (W, H)) -> (F (3, 3) or None, inlier count, flags)``, the
@@ -174,11 +177,14 @@ class ClassicalFlow:
         config = self.config
         image_r, image_s = check_image_pair(image_r, image_s)
         gray_r, gray_s = photometric.to_gray_uint8(image_r), photometric.to_gray_uint8(image_s)
-        candidates, flags = self.learned_candidates(image_r, image_s)
+        with ThreadPoolExecutor(max_workers=1) as pool:  # OpenCV's SIFT beside XLA's ALIKED + LightGlue
+            sift = pool.submit(sift_candidates, gray_r, gray_s, config.matching)
+            learned, flags = self.learned_candidates(image_r, image_s)
+            candidates = [sift.result()] + ([] if learned is None else [learned])
         flags["epipolar_fit"] = "fundamental" if epipolar_fit is None else getattr(epipolar_fit, "__name__",
                                                                                    type(epipolar_fit).__name__)
         reestimate = functools.partial(self.reestimate_fundamental, epipolar_fit=epipolar_fit, flags=flags)
-        seeds = match_and_verify(gray_r, gray_s, config.matching, candidates)
+        seeds = verify(candidates, config.matching)
         flags["seeds_verified"] = int(len(seeds.points_r))
         hypotheses = [np.eye(3)]
         if seeds.fundamental is None:

@@ -20,8 +20,10 @@ inputs; MAGSAC++ is then retried with USAC_ACCURATE), is reported as
 ``fundamental = None`` with the reason in ``status``: the caller must then treat the
 pair as unmatched rather than guess.
 
-OpenCV's global random generator is seeded (0) before matching, so that a pair always
-gives the same result.
+Steps 1-3 are :func:`sift_candidates`, step 4 is :func:`verify`, which may join the
+candidates of other matchers. OpenCV's random generator, one per thread, is seeded (0) at
+the start of each, so that a pair always gives the same result in whichever thread it
+runs (the classical flow runs steps 1-3 beside the learned matcher).
 """
 
 from __future__ import annotations
@@ -176,36 +178,42 @@ def estimate_fundamental(points_r: np.ndarray, points_s: np.ndarray, config: Spa
     return None, inliers, "fundamental matrix estimation failed (" + "; ".join(errors) + ")"
 
 
-def match_and_verify(gray_r: np.ndarray, gray_s: np.ndarray, config: SparseMatchingConfig,
-                     extra_candidates: tuple[np.ndarray, np.ndarray] | None = None) -> VerifiedMatches:
-    """Verified seed matches between two uint8 grey images.
+def sift_candidates(gray_r: np.ndarray, gray_s: np.ndarray, config: SparseMatchingConfig
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate matches ``(points_r (K, 2), points_s (K, 2))`` float32 of steps 1-3.
 
-    ``extra_candidates`` ``(points_r (K, 2), points_s (K, 2))``, matches from another
-    matcher (learned features), join the SIFT candidates before the fundamental matrix
-    is estimated: both sets are verified by the same ``F``.
+    OpenCV's random generator (the FLANN trees draw from it) is seeded first in the calling
+    thread: OpenCV keeps one generator per thread, so the candidates are the same in
+    whichever thread this runs.
     """
     cv2.setRNGSeed(0)
     detector = make_detector(config)
     keypoints_r, descriptors_r = detector.detectAndCompute(gray_r, None)
     keypoints_s, descriptors_s = detector.detectAndCompute(gray_s, None)
-    empty = np.zeros((0, 2), dtype=np.float32)
     if descriptors_r is None or descriptors_s is None:
-        if extra_candidates is None:
-            return VerifiedMatches(empty, empty, np.zeros(0, np.float32), None, 0, "no keypoints")
         index = np.zeros((0, 2), np.int64)
     else:
         index = mutual_ratio_matches(root_sift(descriptors_r), root_sift(descriptors_s), config.ratio)
     points_r = np.float32([keypoints_r[i].pt for i in index[:, 0]]).reshape(-1, 2)
     points_s = np.float32([keypoints_s[i].pt for i in index[:, 1]]).reshape(-1, 2)
-    if extra_candidates is not None:
-        points_r = np.concatenate([points_r, np.asarray(extra_candidates[0], np.float32).reshape(-1, 2)])
-        points_s = np.concatenate([points_s, np.asarray(extra_candidates[1], np.float32).reshape(-1, 2)])
-    candidates = len(points_r)
+    return points_r, points_s
+
+
+def verify(candidates: list[tuple[np.ndarray, np.ndarray]], config: SparseMatchingConfig) -> VerifiedMatches:
+    """Step 4 on the candidate sets ``[(points_r (K, 2), points_s (K, 2)), ...]`` joined in order.
+
+    All sets (SIFT's, a learned matcher's) are verified by the same ``F``.
+    """
+    cv2.setRNGSeed(0)
+    points_r = np.concatenate([np.asarray(p, np.float32).reshape(-1, 2) for p, _ in candidates])
+    points_s = np.concatenate([np.asarray(p, np.float32).reshape(-1, 2) for _, p in candidates])
+    empty, total = np.zeros((0, 2), dtype=np.float32), len(points_r)
     fundamental, inliers, status = estimate_fundamental(points_r, points_s, config)
     if fundamental is not None and inliers.sum() < config.min_verified:
         fundamental, status = None, f"only {inliers.sum()} verified matches (fewer than {config.min_verified})"
     if fundamental is None:
-        return VerifiedMatches(empty, empty, np.zeros(0, np.float32), None, candidates, status)
+        return VerifiedMatches(empty, empty, np.zeros(0, np.float32), None, total, status)
     points_r, points_s = points_r[inliers], points_s[inliers]
     residual = sampson_distance(fundamental, points_r, points_s).astype(np.float32)
-    return VerifiedMatches(points_r, points_s, residual, fundamental, candidates)
+    return VerifiedMatches(points_r, points_s, residual, fundamental, total)
+
