@@ -22,8 +22,12 @@ with the ground truth:
 * ``completed_gt_pose``: the same network fed the true pose (translation normalised to
   ``||t|| = 1``) and the same WBA inputs.
 
-Each method is scored over all pixels with a ground-truth depth (``all``) and over the
-WBA-observed pixels only (``wba_pixels``), the like-for-like comparison with ``wba``.
+Each method is scored over all pixels with a ground-truth depth (``all``), over the
+WBA-observed pixels only (``wba_pixels``, the like-for-like comparison with ``wba``), and
+over the pixels that the source view sees (``covisible``, the ground truth's ``valid_r``)
+and those it does not (``not_covisible``: occluded in the source view or outside it,
+where two views carry no depth evidence and a network has only its prior; at least
+``1 - min_overlap`` of the pairs' pixels can be such).
 
 Metrics (:mod:`dtvsfm_jax.metrics.depth`): DeMoN's L1-inv, sc-inv and L1-rel, per pair
 and then averaged over pairs (and, in ``*_median_over_pairs``, their median over pairs:
@@ -64,7 +68,7 @@ HELD_OUT_SEED_START = 2_000_000
 #: Pair counts of a full and a quick run.
 FULL_PAIRS, QUICK_PAIRS = 16, 2
 METHODS = ("wba", "network_estimated_pose", "network_gt_pose", "completed_estimated_pose", "completed_gt_pose")
-PIXEL_SETS = ("all", "wba_pixels")
+PIXEL_SETS = ("all", "wba_pixels", "covisible", "not_covisible")
 METRICS = ("l1_inv", "sc_inv", "l1_rel")
 
 
@@ -136,11 +140,16 @@ def run(num_pairs: int, checkpoint: Path, completion_checkpoint: Path) -> dict:
             record.update({"rotation_error_deg": float(motion.rotation),
                            "translation_angle_error_deg": float(motion.translation_angle),
                            "wba_status": str(result.flags.get("wba_status"))})
-        on_wba = result.depth_r > 0
+        covisible = np.asarray(pair.valid_r, bool)
+        subsets = {"all": True, "covisible": covisible, "not_covisible": ~covisible}
+        if not result.failed:
+            subsets["wba_pixels"] = result.depth_r > 0
         for method, depth in depths.items():
-            record[method] = {"all": _errors_json(depth, pair.depth_r, t_gt)}
-            if not result.failed:
-                record[method]["wba_pixels"] = _errors_json(np.where(on_wba, depth, 0.0), pair.depth_r, t_gt)
+            record[method] = {}
+            for pixels, mask in subsets.items():
+                errors = _errors_json(np.where(mask, depth, 0.0), pair.depth_r, t_gt)
+                if errors["coverage"] > 0:  # a subset without a predicted pixel is left out, not scored inf
+                    record[method][pixels] = errors
         per_pair.append(record)
     summary = {method: {pixels: _mean_over_pairs([r[method][pixels] for r in per_pair
                                                    if method in r and pixels in r[method]])
