@@ -26,8 +26,9 @@ Each method is scored over all pixels with a ground-truth depth (``all``), over 
 WBA-observed pixels only (``wba_pixels``, the like-for-like comparison with ``wba``), and
 over the pixels that the source view sees (``covisible``, the ground truth's ``valid_r``)
 and those it does not (``not_covisible``: occluded in the source view or outside it,
-where two views carry no depth evidence and a network has only its prior; at least
-``1 - min_overlap`` of the pairs' pixels can be such).
+where two views carry no depth evidence and a network has only its prior; up to
+``1 - min_overlap`` of a pair's pixels, by the scene's ``min_overlap``). A subset in which a
+method predicts no pixel is left out of that method's mean.
 
 Metrics (:mod:`dtvsfm_jax.metrics.depth`): DeMoN's L1-inv, sc-inv and L1-rel, per pair
 and then averaged over pairs (and, in ``*_median_over_pairs``, their median over pairs:
