@@ -15,7 +15,8 @@ Stages (``stages``), each called on its own: the host stages as the pipeline cal
 the JAX stages each compiled alone with :func:`solvers.compilation.jit` and blocked with
 ``jax.block_until_ready``:
 
-* ``flow``: the flow backend on the pair, both directions and confidences;
+* ``flow``: the flow backend on the pair, both directions and confidences (the classical
+  flow with the epipolar fit of the pair's intrinsics, as the pipeline calls it);
 * ``ransac``: :func:`~dtvsfm_jax.pipeline.initial_pose.host_initial_pose` (the grid
   sample, OpenCV's RANSAC, the MSAC polish);
 * ``mask``: :func:`~dtvsfm_jax.pipeline.post_flow.weighted_evidence` (the confidence and
@@ -77,7 +78,7 @@ from dtvsfm_jax.evaluation.pair_samples import load_pair_sample
 from dtvsfm_jax.metrics.pose import pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.bundle_refinement import first_bundle_adjustment, refinement_rounds
-from dtvsfm_jax.pipeline.initial_pose import DenseFlow, host_initial_pose, padded_sparse_matches
+from dtvsfm_jax.pipeline.initial_pose import DenseFlow, flow_epipolar_fit, host_initial_pose, padded_sparse_matches
 from dtvsfm_jax.pipeline.post_flow import weighted_evidence
 from solvers.compilation import jit as solver_jit
 
@@ -157,7 +158,9 @@ def time_stages(pipeline: TwoViewSfM, depth_model, pair: Pair) -> tuple[dict, np
     """
     config = pipeline.config
     times = {}
-    prediction, times["flow"] = _timed(pipeline.flow_backend, pair.image_r, pair.image_s)
+    # As the pipeline calls it: the classical flow with the epipolar fit of the known intrinsics.
+    fit = {"epipolar_fit": flow_epipolar_fit(pair.K_r, pair.K_s, config)} if config.flow_backend == "classical" else {}
+    prediction, times["flow"] = _timed(pipeline.flow_backend, pair.image_r, pair.image_s, **fit)
     flow = DenseFlow.of(prediction)
     sparse_matches = prediction.sparse if config.use_sparse_matches else None
     sparse = padded_sparse_matches(sparse_matches)
