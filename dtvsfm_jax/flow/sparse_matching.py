@@ -216,4 +216,3 @@ def verify(candidates: list[tuple[np.ndarray, np.ndarray]], config: SparseMatchi
     points_r, points_s = points_r[inliers], points_s[inliers]
     residual = sampson_distance(fundamental, points_r, points_s).astype(np.float32)
     return VerifiedMatches(points_r, points_s, residual, fundamental, total)
-
