@@ -129,6 +129,8 @@ def test_sift_candidates_and_seeds_are_the_same_in_any_thread():
     seeds = verify([expected], config)
     cv2.setRNGSeed(7)
     np.testing.assert_array_equal(verify([threaded], config).fundamental, seeds.fundamental)
+    nothing = verify([], config)
+    assert nothing.fundamental is None and nothing.candidates == 0 and "only 0 candidate matches" in nothing.status
     # The verified seeds fit the true geometry: a median within a pixel of the true epipolar lines.
     truth = _ground_truth_sampson(pair.K, pair.K, pair.T_0to1, seeds.points_r, seeds.points_s)
     assert len(seeds.points_r) >= config.min_verified and np.median(truth) < 1.0

@@ -202,12 +202,14 @@ def sift_candidates(gray_r: np.ndarray, gray_s: np.ndarray, config: SparseMatchi
 def verify(candidates: list[tuple[np.ndarray, np.ndarray]], config: SparseMatchingConfig) -> VerifiedMatches:
     """Step 4 on the candidate sets ``[(points_r (K, 2), points_s (K, 2)), ...]`` joined in order.
 
-    All sets (SIFT's, a learned matcher's) are verified by the same ``F``.
+    All sets (SIFT's, a learned matcher's) are verified by the same ``F``; no set at all is
+    no candidate match.
     """
     cv2.setRNGSeed(0)
-    points_r = np.concatenate([np.asarray(p, np.float32).reshape(-1, 2) for p, _ in candidates])
-    points_s = np.concatenate([np.asarray(p, np.float32).reshape(-1, 2) for _, p in candidates])
-    empty, total = np.zeros((0, 2), dtype=np.float32), len(points_r)
+    empty = np.zeros((0, 2), dtype=np.float32)
+    points_r = np.concatenate([empty] + [np.asarray(p, np.float32).reshape(-1, 2) for p, _ in candidates])
+    points_s = np.concatenate([empty] + [np.asarray(p, np.float32).reshape(-1, 2) for _, p in candidates])
+    total = len(points_r)
     fundamental, inliers, status = estimate_fundamental(points_r, points_s, config)
     if fundamental is not None and inliers.sum() < config.min_verified:
         fundamental, status = None, f"only {inliers.sum()} verified matches (fewer than {config.min_verified})"
