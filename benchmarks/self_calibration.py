@@ -1,7 +1,7 @@
 """Self-calibration: the pipeline with the intrinsics withheld (one focal length estimated) against known K.
 
 ``python benchmarks/self_calibration.py --json PATH [--quick] [--scannet DIR] [--synthetic-pairs N]
-[--only synthetic|scannet] [--seed S]``
+[--only synthetic|scannet] [--seed S] [--no-photometric-change]``
 
 Every pair runs in this process in three modes:
 
@@ -37,8 +37,12 @@ Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scanne
 beside the repository, skipped with a message where absent; 15 pairs at 640x480, the
 classical flow), and (b) synthetic pairs at 192x144
 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from :data:`SYNTHETIC_SEED0`) with
-two flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
-where the pixel is seen by the other view), and the classical flow. ``--quick``: 3
+three flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
+where the pixel is seen by the other view), DIS started at the true flow
+(:func:`dis_from_true_flow`, the same confidence: a floor for the classical flow, whose
+dense flow DIS refines) and the classical flow. ``--no-photometric-change`` renders them
+without the source's contrast, brightness and gain change and without image noise
+(``SceneConfig.photometric_change``). ``--quick``: 3
 synthetic pairs and the first 2 ScanNet pairs. ``--seed``: the pipeline's seed
 (``PipelineConfig.seed``: OpenCV's generator before each RANSAC, and the random subsets of
 the shared-focal fit of :mod:`dtvsfm_jax.pose.calibrated_fundamental`), so that runs with
@@ -53,12 +57,15 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dtvsfm_jax.data.pairs_file import read_pairs
 from dtvsfm_jax.data.synthetic import SceneConfig, render_pair
 from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
+from dtvsfm_jax.flow import photometric
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
+from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinementConfig
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import replace_fields
@@ -80,6 +87,32 @@ def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
     noisy = lambda flow: (flow + SYNTHETIC_NOISE_PX * rng.normal(size=flow.shape)).astype(np.float32)  # noqa: E731
     return FlowPrediction(noisy(pair.flow_r2s), noisy(pair.flow_s2r), pair.valid_r.astype(np.float32),
                           pair.valid_s.astype(np.float32))
+
+
+def dis_from_true_flow(gray_a: np.ndarray, gray_b: np.ndarray, flow_ab: np.ndarray) -> np.ndarray:
+    """DIS started at the exact flow: ``u + Y(p + u)``, ``u`` the DIS flow from ``a`` to ``b(p + Y(p))``.
+
+    The source is pre-warped by the true flow ``Y`` (bilinear), DIS (the classical flow's
+    preset) measures what is left, and the two compose. On images that agree exactly with
+    their geometry ``u`` would be zero; what it is instead is the error a DIS refinement
+    makes from the best possible start, a floor for every flow that DIS refines.
+    """
+    height, width = gray_a.shape
+    grid = photometric.pixel_grid(height, width)
+    target = grid + flow_ab
+    prewarped = cv2.remap(gray_b, target[..., 0], target[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    residual = cv2.DISOpticalFlow_create(PrewarpRefinementConfig().dis_preset).calc(gray_a, prewarped, None)
+    moved = grid + residual
+    return (residual + cv2.remap(flow_ab, moved[..., 0], moved[..., 1], cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE)).astype(np.float32)
+
+
+def dis_from_true_flow_prediction(pair) -> FlowPrediction:
+    """:func:`dis_from_true_flow` both ways, confidence the visibility in the other view."""
+    gray_r, gray_s = photometric.to_gray_uint8(pair.image_r), photometric.to_gray_uint8(pair.image_s)
+    return FlowPrediction(dis_from_true_flow(gray_r, gray_s, pair.flow_r2s),
+                          dis_from_true_flow(gray_s, gray_r, pair.flow_s2r),
+                          pair.valid_r.astype(np.float32), pair.valid_s.astype(np.float32))
 
 
 #: The modes that compute their own flow where the benchmark's flow is the classical one (module docstring).
@@ -175,15 +208,17 @@ def scannet(folder: Path, limit: int | None, seed: int) -> dict:
     return run_pairs(samples, flows, pipeline_flow=True, seed=seed)
 
 
-def synthetic(count: int, seed: int) -> dict:
-    pairs = [render_pair(SYNTHETIC_SEED0 + k, SceneConfig(width=SYNTHETIC_SIZE[0], height=SYNTHETIC_SIZE[1]))
-             for k in range(count)]
+def synthetic(count: int, seed: int, photometric_change: bool = True) -> dict:
+    scene = SceneConfig(width=SYNTHETIC_SIZE[0], height=SYNTHETIC_SIZE[1], photometric_change=photometric_change)
+    pairs = [render_pair(SYNTHETIC_SEED0 + k, scene) for k in range(count)]
     samples = [PairSample(f"synthetic_{k}_0", f"synthetic_{k}_1", pair.image_r, pair.image_s, pair.K, pair.K,
                           pair.T_0to1) for k, pair in enumerate(pairs)]
     backend = make_flow_backend("classical")
     return {"true_flow_plus_noise": run_pairs(samples, [true_flow_with_noise(pair, SYNTHETIC_SEED0 + k)
                                                         for k, pair in enumerate(pairs)], pipeline_flow=False,
                                                seed=seed),
+            "dis_from_true_flow": run_pairs(samples, [dis_from_true_flow_prediction(pair) for pair in pairs],
+                                            pipeline_flow=False, seed=seed),
             "classical_flow": run_pairs(samples, [backend(sample.image_r, sample.image_s) for sample in samples],
                                         pipeline_flow=True, seed=seed)}
 
@@ -201,10 +236,13 @@ def main() -> None:
     parser.add_argument("--scannet", type=Path, default=DEFAULT_SCANNET, help="ScanNet sample folder")
     parser.add_argument("--only", choices=("synthetic", "scannet"), help="run one of the two datasets")
     parser.add_argument("--seed", type=int, default=PipelineConfig().seed, help="the pipeline's seed")
+    parser.add_argument("--no-photometric-change", action="store_true",
+                        help="render the synthetic pairs without their photometric change and noise")
     args = parser.parse_args()
     report = {"command": "python " + " ".join(sys.argv)}
     if args.only != "scannet":
-        report["synthetic"] = synthetic(3 if args.quick else args.synthetic_pairs, args.seed)
+        report["synthetic"] = synthetic(3 if args.quick else args.synthetic_pairs, args.seed,
+                                        not args.no_photometric_change)
     if args.only != "synthetic":
         if (args.scannet / "pairs_with_gt.txt").is_file():
             report["scannet"] = scannet(args.scannet, 2 if args.quick else None, args.seed)
