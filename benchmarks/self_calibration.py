@@ -35,7 +35,10 @@ of the others.
 
 Datasets: (a) the ScanNet sample (``--scannet``, default ``../shared/data/scannet_sample``
 beside the repository, skipped with a message where absent; 15 pairs at 640x480, the
-classical flow), and (b) synthetic pairs at 192x144
+classical flow; its ``flow_on_true_epipolar_lines`` part runs every mode on the free-``F``
+classical flow with each target moved onto its true epipolar line plus independent noise,
+:func:`on_true_epipolar_lines`, an oracle of the ground-truth pose: what the pipeline
+would reach if the flow's errors across the lines were independent), and (b) synthetic pairs at 192x144
 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from :data:`SYNTHETIC_SEED0`) with
 three flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
 where the pixel is seen by the other view), DIS started at the true flow
@@ -69,6 +72,7 @@ from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinementConfig
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import replace_fields
+from dtvsfm_jax.pose.calibrated_fundamental import fundamental_from_pose
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
@@ -113,6 +117,31 @@ def dis_from_true_flow_prediction(pair) -> FlowPrediction:
     return FlowPrediction(dis_from_true_flow(gray_r, gray_s, pair.flow_r2s),
                           dis_from_true_flow(gray_s, gray_r, pair.flow_s2r),
                           pair.valid_r.astype(np.float32), pair.valid_s.astype(np.float32))
+
+
+def on_true_epipolar_lines(flow_ab: np.ndarray, F_ab: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Each target moved to the nearest point of its pixel's true epipolar line, plus ``N(0, SYNTHETIC_NOISE_PX^2)``.
+
+    ``F_ab`` the ground truth's fundamental matrix (``x_b^T F_ab x_a = 0``). The flow keeps
+    its error along the line (which costs the focal length nothing, README) and trades its
+    error across the line for independent noise: an oracle of the ground-truth pose.
+    """
+    height, width = flow_ab.shape[:2]
+    grid = photometric.pixel_grid(height, width).astype(np.float64)
+    line = np.concatenate([grid, np.ones((height, width, 1))], axis=-1) @ F_ab.T
+    target = grid + flow_ab
+    distance = (np.sum(line[..., :2] * target, axis=-1) + line[..., 2]) / np.sum(line[..., :2] ** 2, axis=-1)
+    projected = target - distance[..., None] * line[..., :2]
+    noise = SYNTHETIC_NOISE_PX * rng.normal(size=flow_ab.shape)
+    return (projected + noise - grid).astype(np.float32)
+
+
+def flow_on_true_epipolar_lines(sample: PairSample, flow: FlowPrediction, seed: int) -> FlowPrediction:
+    """:func:`on_true_epipolar_lines` both ways, with the flow's confidences (no sparse matches)."""
+    rng = np.random.default_rng(seed)
+    F_rs = fundamental_from_pose(sample.K_r, sample.K_s, sample.T_0to1)
+    return FlowPrediction(on_true_epipolar_lines(flow.flow_r2s, F_rs, rng),
+                          on_true_epipolar_lines(flow.flow_s2r, F_rs.T, rng), flow.confidence_r, flow.confidence_s)
 
 
 #: The modes that compute their own flow where the benchmark's flow is the classical one (module docstring).
@@ -205,7 +234,11 @@ def scannet(folder: Path, limit: int | None, seed: int) -> dict:
     samples = list(iter_pair_samples(records, folder, resize=(640, 480)))
     backend = make_flow_backend("classical")
     flows = [backend(sample.image_r, sample.image_s) for sample in samples]
-    return run_pairs(samples, flows, pipeline_flow=True, seed=seed)
+    report = run_pairs(samples, flows, pipeline_flow=True, seed=seed)
+    report["flow_on_true_epipolar_lines"] = run_pairs(
+        samples, [flow_on_true_epipolar_lines(sample, flow, seed) for sample, flow in zip(samples, flows)],
+        pipeline_flow=False, seed=seed)
+    return report
 
 
 def synthetic(count: int, seed: int, photometric_change: bool = True) -> dict:
@@ -224,8 +257,9 @@ def synthetic(count: int, seed: int, photometric_change: bool = True) -> dict:
 
 
 def _headline(part: dict) -> dict:
-    """The summary without the per-pair rows."""
-    return {key: value for key, value in part.items() if key != "per_pair"}
+    """The summary without the per-pair rows (of its nested summaries too)."""
+    return {key: _headline(value) if isinstance(value, dict) and "per_pair" in value else value
+            for key, value in part.items() if key != "per_pair"}
 
 
 def main() -> None:
