@@ -40,7 +40,7 @@ classical flow with each target moved onto its true epipolar line plus independe
 :func:`on_true_epipolar_lines`, an oracle of the ground-truth pose: what the pipeline
 would reach if the flow's errors across the lines were independent), and (b) synthetic pairs at 192x144
 (:func:`dtvsfm_jax.data.synthetic.render_pair`, seeds from :data:`SYNTHETIC_SEED0`) with
-three flows: the true flow plus Gaussian noise of :data:`SYNTHETIC_NOISE_PX` (confidence 1
+three flows: the true flow plus Gaussian noise of :data:`INDEPENDENT_NOISE_PX` (confidence 1
 where the pixel is seen by the other view), DIS started at the true flow
 (:func:`dis_from_true_flow`, the same confidence: a floor for the classical flow, whose
 dense flow DIS refines) and the classical flow. ``--no-photometric-change`` renders them
@@ -69,6 +69,7 @@ from dtvsfm_jax.evaluation.pair_samples import PairSample, iter_pair_samples
 from dtvsfm_jax.flow import photometric
 from dtvsfm_jax.flow.base import FlowPrediction, make_flow_backend
 from dtvsfm_jax.flow.prewarp_refinement import PrewarpRefinementConfig
+from dtvsfm_jax.flow.sparse_matching import epipolar_lines
 from dtvsfm_jax.metrics.pose import FAILED_ERROR_DEG, pose_auc, pose_error
 from dtvsfm_jax.pipeline import PipelineConfig, TwoViewSfM
 from dtvsfm_jax.pipeline.config import replace_fields
@@ -79,16 +80,18 @@ DEFAULT_SCANNET = REPO_ROOT.parent / "shared" / "data" / "scannet_sample"
 #: Seeds of the synthetic pairs (disjoint from the other benchmarks' and the networks' training seeds).
 SYNTHETIC_SEED0 = 6_000_000
 SYNTHETIC_SIZE = (192, 144)
-SYNTHETIC_NOISE_PX = 0.5
+#: Standard deviation (pixels) of the independent noise of the flows that model it: the synthetic true flow
+#: plus noise and the ScanNet flow moved onto the true epipolar lines.
+INDEPENDENT_NOISE_PX = 0.5
 MODES = ("known", "shared_focal", "shared_focal_free_fundamental")
 #: Each mode's ``wba.calibration``.
 CALIBRATION = {"known": "known", "shared_focal": "shared_focal", "shared_focal_free_fundamental": "shared_focal"}
 
 
 def true_flow_with_noise(pair, seed: int) -> FlowPrediction:
-    """The rendered pair's true flow plus ``N(0, SYNTHETIC_NOISE_PX^2)``, confidence its visibility."""
+    """The rendered pair's true flow plus ``N(0, INDEPENDENT_NOISE_PX^2)``, confidence its visibility."""
     rng = np.random.default_rng(seed)
-    noisy = lambda flow: (flow + SYNTHETIC_NOISE_PX * rng.normal(size=flow.shape)).astype(np.float32)  # noqa: E731
+    noisy = lambda flow: (flow + INDEPENDENT_NOISE_PX * rng.normal(size=flow.shape)).astype(np.float32)  # noqa: E731
     return FlowPrediction(noisy(pair.flow_r2s), noisy(pair.flow_s2r), pair.valid_r.astype(np.float32),
                           pair.valid_s.astype(np.float32))
 
@@ -101,14 +104,10 @@ def dis_from_true_flow(gray_a: np.ndarray, gray_b: np.ndarray, flow_ab: np.ndarr
     their geometry ``u`` would be zero; what it is instead is the error a DIS refinement
     makes from the best possible start, a floor for every flow that DIS refines.
     """
-    height, width = gray_a.shape
-    grid = photometric.pixel_grid(height, width)
-    target = grid + flow_ab
-    prewarped = cv2.remap(gray_b, target[..., 0], target[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grid = photometric.pixel_grid(*gray_a.shape)
+    prewarped = photometric.sample(gray_b, grid + flow_ab)
     residual = cv2.DISOpticalFlow_create(PrewarpRefinementConfig().dis_preset).calc(gray_a, prewarped, None)
-    moved = grid + residual
-    return (residual + cv2.remap(flow_ab, moved[..., 0], moved[..., 1], cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_REPLICATE)).astype(np.float32)
+    return (residual + photometric.sample(flow_ab, grid + residual)).astype(np.float32)
 
 
 def dis_from_true_flow_prediction(pair) -> FlowPrediction:
@@ -120,19 +119,18 @@ def dis_from_true_flow_prediction(pair) -> FlowPrediction:
 
 
 def on_true_epipolar_lines(flow_ab: np.ndarray, F_ab: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Each target moved to the nearest point of its pixel's true epipolar line, plus ``N(0, SYNTHETIC_NOISE_PX^2)``.
+    """Each target moved to the nearest point of its pixel's true epipolar line, plus ``N(0, INDEPENDENT_NOISE_PX^2)``.
 
     ``F_ab`` the ground truth's fundamental matrix (``x_b^T F_ab x_a = 0``). The flow keeps
     its error along the line (which costs the focal length nothing, README) and trades its
     error across the line for independent noise: an oracle of the ground-truth pose.
     """
-    height, width = flow_ab.shape[:2]
-    grid = photometric.pixel_grid(height, width).astype(np.float64)
-    line = np.concatenate([grid, np.ones((height, width, 1))], axis=-1) @ F_ab.T
+    grid = photometric.pixel_grid(*flow_ab.shape[:2]).astype(np.float64)
+    line = epipolar_lines(F_ab, grid)
     target = grid + flow_ab
     distance = (np.sum(line[..., :2] * target, axis=-1) + line[..., 2]) / np.sum(line[..., :2] ** 2, axis=-1)
     projected = target - distance[..., None] * line[..., :2]
-    noise = SYNTHETIC_NOISE_PX * rng.normal(size=flow_ab.shape)
+    noise = INDEPENDENT_NOISE_PX * rng.normal(size=flow_ab.shape)
     return (projected + noise - grid).astype(np.float32)
 
 
